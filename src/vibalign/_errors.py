@@ -1,0 +1,50 @@
+"""The package's exceptions.
+
+Every user mistake raises one of these with a single-line message that names the
+problem and the fix; the CLI prints that line and exits with code 2.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "ConfigError",
+    "DeviceError",
+    "FrameTimeoutError",
+    "InputError",
+    "RobotFaultError",
+    "SessionFormatError",
+    "VibalignError",
+    "VibratorFaultError",
+]
+
+
+class VibalignError(Exception):
+    """Base class of all vibalign errors."""
+
+
+class InputError(VibalignError, ValueError):
+    """Bad input data or arguments (wrong shape, non-finite values, unreadable file...)."""
+
+
+class ConfigError(VibalignError, ValueError):
+    """An invalid configuration value or file."""
+
+
+class SessionFormatError(VibalignError, ValueError):
+    """A session file that is corrupt, truncated or written by a newer layout version."""
+
+
+class DeviceError(VibalignError, ConnectionError):
+    """A hardware device could not be reached or stopped answering."""
+
+
+class FrameTimeoutError(DeviceError):
+    """A frame source delivered no frame within its timeout."""
+
+
+class RobotFaultError(DeviceError):
+    """The robot reported a fault (protective stop, e-stop, pose error, lost connection)."""
+
+
+class VibratorFaultError(DeviceError):
+    """The needle vibrator reported a fault or stopped answering."""

@@ -1,0 +1,170 @@
+"""Small value types shared by every part of the package.
+
+Conventions (see docs/architecture.md):
+
+* Probe frame {p}: x = lateral (along the transducer array, image columns),
+  y = elevation (normal to the image plane), z = axial (depth into tissue, image rows).
+* Lengths in millimetres, angles in degrees, time in seconds, rates in Hz.
+* A :class:`Pose` maps probe-frame coordinates to world coordinates.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+__all__ = ["Axis", "FrameBatch", "Pose", "ProbeMove"]
+
+
+class Axis(str, enum.Enum):
+    """The degree of freedom a restoration acts on."""
+
+    TRANSLATION = "translation"  # mm along the probe's elevation axis (y)
+    ROTATION = "rotation"  # deg about the probe's vertical axis (z)
+
+    @property
+    def unit(self) -> str:
+        return "mm" if self is Axis.TRANSLATION else "deg"
+
+
+@dataclass(frozen=True)
+class ProbeMove:
+    """A relative motion expressed in the probe frame.
+
+    Parameters
+    ----------
+    translation_mm : (3,) array_like
+        Translation (x lateral, y elevation, z axial) in mm.
+    rotation_deg : (3,) array_like
+        Rotation vector (axis * angle) in degrees about the probe axes, applied about
+        the robot's configured pivot.
+    """
+
+    translation_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rotation_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        t = tuple(float(v) for v in self.translation_mm)
+        r = tuple(float(v) for v in self.rotation_deg)
+        if len(t) != 3 or len(r) != 3:
+            raise ValueError("ProbeMove: translation_mm and rotation_deg need 3 components each")
+        if not all(np.isfinite(t + r)):
+            raise ValueError("ProbeMove: components must be finite")
+        object.__setattr__(self, "translation_mm", t)
+        object.__setattr__(self, "rotation_deg", r)
+
+    @classmethod
+    def along(cls, axis: Axis | str, amount: float) -> ProbeMove:
+        """A move of ``amount`` (mm or deg) along one restoration axis."""
+        axis = Axis(axis)
+        if axis is Axis.TRANSLATION:
+            return cls(translation_mm=(0.0, float(amount), 0.0))
+        return cls(rotation_deg=(0.0, 0.0, float(amount)))
+
+    def amount(self, axis: Axis | str) -> float:
+        """The component of this move along one restoration axis."""
+        axis = Axis(axis)
+        return self.translation_mm[1] if axis is Axis.TRANSLATION else self.rotation_deg[2]
+
+    @property
+    def is_zero(self) -> bool:
+        return not any(self.translation_mm) and not any(self.rotation_deg)
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A rigid pose: world position (mm) and orientation of the probe frame.
+
+    ``rotation`` is a (3, 3) matrix whose columns are the probe axes in world coordinates.
+    """
+
+    position_mm: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+
+    def __post_init__(self) -> None:
+        p = np.asarray(self.position_mm, dtype=float).reshape(3).copy()
+        r = np.asarray(self.rotation, dtype=float).reshape(3, 3).copy()
+        p.flags.writeable = False
+        r.flags.writeable = False
+        object.__setattr__(self, "position_mm", p)
+        object.__setattr__(self, "rotation", r)
+
+    @classmethod
+    def from_rotvec(cls, position_mm, rotvec_deg) -> Pose:
+        return cls(
+            position_mm,
+            Rotation.from_rotvec(np.asarray(rotvec_deg, float), degrees=True).as_matrix(),
+        )
+
+    @property
+    def rotvec_deg(self) -> np.ndarray:
+        return Rotation.from_matrix(self.rotation).as_rotvec(degrees=True)
+
+    def as_vector(self) -> np.ndarray:
+        """``[x, y, z, rx, ry, rz]`` in mm and degrees (rotation vector)."""
+        return np.concatenate([self.position_mm, self.rotvec_deg])
+
+    def moved(self, move: ProbeMove, *, pivot_mm=(0.0, 0.0, 0.0)) -> Pose:
+        """The pose after a relative ``move`` in this pose's probe frame.
+
+        The rotation turns about ``pivot_mm`` (a point given in the probe frame).
+        """
+        pivot_world = self.position_mm + self.rotation @ np.asarray(pivot_mm, float)
+        d_rot = Rotation.from_rotvec(np.asarray(move.rotation_deg), degrees=True).as_matrix()
+        new_rot = self.rotation @ d_rot
+        # rotate the probe origin about the pivot, then translate in the (old) probe frame
+        origin = pivot_world + new_rot @ (-np.asarray(pivot_mm, float))
+        origin = origin + self.rotation @ np.asarray(move.translation_mm)
+        return Pose(origin, new_rot)
+
+    def relative_to(self, other: Pose) -> np.ndarray:
+        """``[dx, dy, dz, rx, ry, rz]`` of this pose in ``other``'s probe frame (mm, deg)."""
+        r_rel = other.rotation.T @ self.rotation
+        t_rel = other.rotation.T @ (self.position_mm - other.position_mm)
+        return np.concatenate([t_rel, Rotation.from_matrix(r_rel).as_rotvec(degrees=True)])
+
+
+@dataclass(frozen=True)
+class FrameBatch:
+    """A run of B-mode frames with their timing.
+
+    Parameters
+    ----------
+    frames : (T, H, W) ndarray
+        Grey-level frames as acquired (uint8, uint16 or float).
+    fs : float
+        Nominal frame rate in Hz.
+    timestamps : (T,) ndarray of float or None
+        Acquisition time of each frame in seconds, where known.
+    meta : dict
+        Source-specific facts (path, device, dropped-frame counts, pose...).
+    """
+
+    frames: np.ndarray
+    fs: float
+    timestamps: np.ndarray | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.frames.ndim != 3:
+            raise ValueError(f"FrameBatch: frames must be (T, H, W), got shape {self.frames.shape}")
+        if not (np.isfinite(self.fs) and self.fs > 0):
+            raise ValueError(f"FrameBatch: fs must be a positive frame rate in Hz, got {self.fs}")
+        if self.timestamps is not None:
+            ts = np.asarray(self.timestamps, dtype=float)
+            if ts.shape != (self.frames.shape[0],):
+                raise ValueError(
+                    f"FrameBatch: {ts.shape[0]} timestamps for {self.frames.shape[0]} frames"
+                )
+            object.__setattr__(self, "timestamps", ts)
+
+    def __len__(self) -> int:
+        return int(self.frames.shape[0])
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (int(self.frames.shape[1]), int(self.frames.shape[2]))

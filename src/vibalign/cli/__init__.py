@@ -1,0 +1,44 @@
+"""The ``vibalign`` command line: a thin layer that parses and calls the library.
+
+Each command group lives in its own module with a ``register(app)`` function.
+"""
+
+from __future__ import annotations
+
+import typer
+
+from .. import __version__
+from . import _energy, _hardware, _restore, _session, _sim
+
+__all__ = ["app", "main"]
+
+app = typer.Typer(
+    name="vibalign",
+    help="Vibration-based needle alignment for robotic ultrasound.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        print(f"vibalign {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(
+        False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
+    ),
+) -> None:
+    """Vibration-based needle alignment for robotic ultrasound."""
+
+
+for _module in (_energy, _sim, _restore, _session, _hardware):
+    _module.register(app)
+
+
+def main() -> None:
+    app()

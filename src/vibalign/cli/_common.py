@@ -1,0 +1,52 @@
+"""Helpers shared by the command modules: user-error handling and JSON output."""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import typer
+
+from .._errors import VibalignError
+
+__all__ = ["echo_json", "fail", "user_errors", "warn"]
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+# Errors a user can cause and fix: printed as one line, exit code 2, no traceback.
+USER_ERRORS: tuple[type[BaseException], ...] = (VibalignError, FileNotFoundError, PermissionError)
+
+
+def fail(message: str, code: int = 2) -> typer.Exit:
+    """Print ``vibalign: error: message`` on stderr and return the Exit to raise."""
+    print(f"vibalign: error: {message}", file=sys.stderr)
+    return typer.Exit(code)
+
+
+def warn(message: str) -> None:
+    print(f"vibalign: warning: {message}", file=sys.stderr)
+
+
+def user_errors(func: F) -> F:
+    """Decorator for commands: turn user errors into one stderr line and exit code 2."""
+
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        try:
+            return func(*args, **kwargs)
+        except USER_ERRORS as exc:
+            msg = str(exc) or type(exc).__name__
+            if isinstance(exc, OSError) and exc.filename:
+                msg = f"{exc.strerror or msg}: {exc.filename}"
+            raise fail(msg.splitlines()[0]) from None
+
+    return wrapper  # type: ignore[return-value]
+
+
+def echo_json(obj: Any) -> None:
+    """Print exactly one JSON object on stdout."""
+    sys.stdout.write(json.dumps(obj, allow_nan=False) + "\n")
+    sys.stdout.flush()

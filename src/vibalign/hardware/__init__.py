@@ -1,0 +1,9 @@
+"""Hardware Protocols and adapters.
+
+Adapters for real devices live one per module and import their driver libraries lazily,
+so ``import vibalign.hardware`` never needs an optional extra.
+"""
+
+from .base import Device, FrameSource, ProbeRobot, Vibrator
+
+__all__ = ["Device", "FrameSource", "ProbeRobot", "Vibrator"]
