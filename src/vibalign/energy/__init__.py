@@ -1,5 +1,29 @@
-"""The vibration-energy heatmap and metric."""
+"""The vibration-energy heatmap and metric (paper section II, eqs. 1-3).
 
-from ._core import bandpass_energy, energy_metric
+``bandpass_energy`` gives the per-pixel energy in a frequency band, ``energy_metric``
+its mean (E_avg), ``StreamingEnergy`` the same over a sliding window of pushed frames.
+"""
 
-__all__ = ["bandpass_energy", "energy_metric"]
+from ._core import (
+    band_bins,
+    bandpass_energy,
+    energy_metric,
+    frame_interval_jitter,
+    min_frames,
+    to_grey,
+    validate_band,
+    validate_roi,
+)
+from ._resample import resample_uniform
+
+__all__ = [
+    "band_bins",
+    "bandpass_energy",
+    "energy_metric",
+    "frame_interval_jitter",
+    "min_frames",
+    "resample_uniform",
+    "to_grey",
+    "validate_band",
+    "validate_roi",
+]
