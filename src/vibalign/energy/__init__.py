@@ -15,8 +15,10 @@ from ._core import (
     validate_roi,
 )
 from ._resample import resample_uniform
+from ._streaming import StreamingEnergy
 
 __all__ = [
+    "StreamingEnergy",
     "band_bins",
     "bandpass_energy",
     "energy_metric",

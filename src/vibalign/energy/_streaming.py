@@ -1,0 +1,214 @@
+"""Band energy over a sliding window of pushed frames (a sliding DFT of the in-band bins)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .._errors import InputError
+from ._core import (
+    _bin_weights,
+    _check_bins,
+    _project,
+    band_bins,
+    dft_matrix,
+    to_grey,
+    validate_band,
+    validate_fs,
+)
+
+__all__ = ["StreamingEnergy"]
+
+
+class StreamingEnergy:
+    """The vibration-energy heatmap of the last ``window`` frames, updated per frame.
+
+    After each :meth:`push`, :attr:`heatmap` equals
+    ``bandpass_energy(last_window_frames, fs=fs, band=band, inclusive=inclusive)``.
+
+    Algorithm: for each in-band rfft bin ``k`` it keeps ``Y_k = sum_m x_m e^{-i 2 pi k m / N}``
+    over the absolute frame indices ``m`` of the current window (``N = window``).  That
+    differs from the window's own DFT coefficient only by the phase factor
+    ``e^{i 2 pi k s / N}`` (``s`` = index of the window's first frame), which leaves
+    ``|X_k|`` -- all the energy needs -- unchanged.  A push of frame ``m`` replaces frame
+    ``m - N`` (same phase), so ``Y_k += (x_m - x_{m-N}) e^{-i 2 pi k m / N}``: O(K * H * W)
+    per push, independent of the window length.  A ring buffer holds the last ``N`` frames,
+    frame ``m`` in slot ``m mod N``; every ``resync_every`` pushes ``Y`` is recomputed exactly
+    from the ring (one matrix product), so rounding errors cannot accumulate.
+
+    Parameters
+    ----------
+    shape : (2,) tuple of int
+        ``(H, W)`` of the frames.
+    fs : float
+        Frame rate in Hz.
+    window : int
+        Number of frames ``N`` the heatmap describes.
+    band : (2,) tuple of float
+        ``(f_low, f_high)`` in Hz.
+    inclusive : bool
+        Band-edge rule, as in :func:`bandpass_energy`.
+    resync_every : int, optional
+        Exact recomputation period in pushes (default: ``window``, which keeps the
+        amortised cost O(K * H * W)).
+    channel_order : {"rgb", "bgr"}
+        Channel order of colour frames ``(H, W, 3)``.
+
+    Attributes
+    ----------
+    count : int
+        Frames pushed since creation or :meth:`reset`.
+    ready : bool
+        Whether ``window`` frames have been pushed.
+    """
+
+    def __init__(
+        self,
+        shape,
+        *,
+        fs: float,
+        window: int,
+        band=(1.5, 2.5),
+        inclusive: bool = False,
+        resync_every: int | None = None,
+        channel_order: str = "rgb",
+    ) -> None:
+        try:
+            h, w = (int(v) for v in shape)
+        except (TypeError, ValueError):
+            raise InputError(f"shape must be (H, W) in pixels, got {shape!r}") from None
+        if h <= 0 or w <= 0:
+            raise InputError(f"shape must be positive (H, W), got {shape!r}")
+        self.fs = validate_fs(fs)
+        self.band = validate_band(band, fs=self.fs)
+        if int(window) != window or window < 2:
+            raise InputError(f"window must be an integer >= 2 frames, got {window!r}")
+        self.window = int(window)
+        self.inclusive = bool(inclusive)
+        self.shape = (h, w)
+        self.channel_order = channel_order
+        bins = band_bins(self.window, self.fs, self.band, inclusive=self.inclusive)
+        _check_bins(bins, self.window, self.fs, self.band, self.inclusive)
+        if resync_every is None:
+            resync_every = self.window
+        if int(resync_every) != resync_every or resync_every < 1:
+            raise InputError(f"resync_every must be a positive integer, got {resync_every!r}")
+        self.resync_every = int(resync_every)
+        self._bins = bins
+        self._weights = _bin_weights(bins, self.window)
+        self._mat = dft_matrix(bins, self.window)  # (2K, N): cos rows then sin rows
+        phase = 2.0 * np.pi * np.outer(bins, np.arange(self.window)) / self.window
+        self._cos = np.cos(phase)  # (K, N): phase of slot j for bin k
+        self._sin = np.sin(phase)
+        self.reset()
+
+    # -- state ---------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget every pushed frame."""
+        k = self._bins.size
+        n_pix = self.shape[0] * self.shape[1]
+        self.count = 0
+        self._since_sync = 0
+        self._ring: np.ndarray | None = None  # allocated at the first push (its dtype)
+        self._re = np.zeros((k, n_pix))
+        self._im = np.zeros((k, n_pix))
+        self._heat: np.ndarray | None = None
+
+    @property
+    def ready(self) -> bool:
+        """True once ``window`` frames have been pushed."""
+        return self.count >= self.window
+
+    @property
+    def start(self) -> int:
+        """Index (0-based, counted since reset) of the oldest frame in the window."""
+        return max(0, self.count - self.window)
+
+    # -- pushing -------------------------------------------------------------------------
+    def _frame(self, frame) -> np.ndarray:
+        x = np.asarray(frame)
+        if x.ndim == 3 and x.shape[-1] == 3:
+            x = to_grey(x, channel_order=self.channel_order)
+        if x.shape != self.shape:
+            raise InputError(
+                f"frame has shape {x.shape}, expected {self.shape} (or {(*self.shape, 3)})"
+            )
+        if x.dtype == bool or not (
+            np.issubdtype(x.dtype, np.integer) or np.issubdtype(x.dtype, np.floating)
+        ):
+            raise InputError(f"frame must be real-valued, got dtype {x.dtype}")
+        if np.issubdtype(x.dtype, np.floating) and not np.all(np.isfinite(x)):
+            raise InputError("frame contains non-finite values (NaN or inf); clean it first")
+        return x
+
+    def _ensure_ring(self, dtype: np.dtype) -> None:
+        if self._ring is None:
+            keep = dtype if dtype in (np.uint8, np.uint16, np.float32) else np.float64
+            self._ring = np.zeros((self.window, *self.shape), dtype=keep)
+        elif not np.can_cast(dtype, self._ring.dtype, casting="safe"):
+            self._ring = self._ring.astype(np.float64)
+
+    def push(self, frame) -> StreamingEnergy:
+        """Add one frame ``(H, W)`` (or ``(H, W, 3)`` colour); returns ``self``."""
+        x = self._frame(frame)
+        self._ensure_ring(x.dtype)
+        slot = self.count % self.window
+        diff = x.astype(np.float64).reshape(-1)
+        diff -= self._ring[slot].reshape(-1)
+        self._ring[slot] = x
+        for i in range(self._bins.size):
+            c, s = self._cos[i, slot], self._sin[i, slot]
+            if c:
+                self._re[i] += c * diff
+            if s:
+                self._im[i] -= s * diff
+        self.count += 1
+        self._since_sync += 1
+        self._heat = None
+        if self._since_sync >= self.resync_every and self.ready:
+            self._resync()
+        return self
+
+    def extend(self, frames) -> StreamingEnergy:
+        """Push every frame of a ``(n, H, W)`` (or ``(n, H, W, 3)``) block in order."""
+        for frame in np.asarray(frames):
+            self.push(frame)
+        return self
+
+    def _resync(self) -> None:
+        ring = self._ring.reshape(self.window, -1)
+        proj = _project(ring, self._mat)
+        k = self._bins.size
+        self._re = proj[:k].copy()
+        self._im = -proj[k:]
+        self._since_sync = 0
+
+    # -- results -------------------------------------------------------------------------
+    def _require_ready(self) -> None:
+        if not self.ready:
+            raise InputError(
+                f"StreamingEnergy has {self.count} of {self.window} frames; "
+                "push more (check .ready) before reading the heatmap"
+            )
+
+    @property
+    def heatmap(self) -> np.ndarray:
+        """(H, W) ndarray of float64: band energy of the last ``window`` frames."""
+        self._require_ready()
+        if self._heat is None:
+            power = self._re**2 + self._im**2
+            heat = (self._weights @ power) / self.window
+            heat = heat.reshape(self.shape)
+            heat.flags.writeable = False
+            self._heat = heat
+        return self._heat
+
+    @property
+    def metric(self) -> float:
+        """E_avg (eq. 3) of the current heatmap."""
+        return float(self.heatmap.mean())
+
+    def __repr__(self) -> str:
+        return (
+            f"StreamingEnergy(shape={self.shape}, fs={self.fs:g}, window={self.window}, "
+            f"band={self.band}, count={self.count})"
+        )

@@ -1,0 +1,128 @@
+"""StreamingEnergy: streamed == one-shot, no drift, validation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vibalign import InputError
+from vibalign.energy import StreamingEnergy, bandpass_energy
+
+
+def _frames(n, shape=(3, 4), *, fs=30.0, seed=0, dtype=np.float64, offset=500.0):
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / fs
+    x = offset + rng.normal(0, 5, (n, *shape)) + 8 * np.sin(2 * np.pi * 2.0 * t)[:, None, None]
+    if np.issubdtype(dtype, np.integer):
+        x = np.clip(x - offset + 128, 0, 255)
+    return x.astype(dtype)
+
+
+def _rel(a, b):
+    return float(np.max(np.abs(a - b) / np.abs(b)))
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32, np.uint8])
+@pytest.mark.parametrize(("window", "band"), [(60, (1.5, 2.5)), (45, (0.5, 4.0)), (17, (1.0, 3.0))])
+def test_streamed_equals_one_shot_at_every_push(dtype, window, band):
+    x = _frames(3 * window + 7, dtype=dtype)
+    s = StreamingEnergy(x.shape[1:], fs=30.0, window=window, band=band)
+    for i, frame in enumerate(x):
+        assert s.push(frame) is s
+        assert s.count == i + 1
+        assert s.ready == (i + 1 >= window)
+        if s.ready:
+            ref = bandpass_energy(x[i + 1 - window : i + 1], fs=30.0, band=band)
+            assert _rel(s.heatmap, ref) <= 1e-6
+            assert s.metric == pytest.approx(float(ref.mean()), rel=1e-6)
+            assert s.start == i + 1 - window
+
+
+def test_inclusive_edges_follow_bandpass_energy():
+    x = _frames(90)
+    s = StreamingEnergy((3, 4), fs=30.0, window=60, band=(1.5, 2.5), inclusive=True)
+    s.extend(x)
+    ref = bandpass_energy(x[-60:], fs=30.0, band=(1.5, 2.5), inclusive=True)
+    assert _rel(s.heatmap, ref) <= 1e-9
+
+
+def test_no_drift_after_ten_thousand_pushes():
+    n, window = 10_050, 60
+    x = _frames(n, shape=(2, 2), offset=3000.0, seed=1)
+    checks = {window, 1234, 5000, 9999, n}
+    for resync in (None, 7, 10**9):  # default, frequent, and never (pure recursion)
+        s = StreamingEnergy((2, 2), fs=30.0, window=window, resync_every=resync)
+        for i, frame in enumerate(x, start=1):
+            s.push(frame)
+            if i in checks:
+                ref = bandpass_energy(x[i - window : i], fs=30.0)
+                assert _rel(s.heatmap, ref) <= 1e-6, (resync, i)
+
+
+def test_chunked_extend_equals_one_shot_and_frame_pushes():
+    x = _frames(200, seed=2)
+    a = StreamingEnergy((3, 4), fs=30.0, window=60)
+    b = StreamingEnergy((3, 4), fs=30.0, window=60)
+    for chunk in np.array_split(x, [13, 50, 51, 140]):
+        a.extend(chunk)
+    for frame in x:
+        b.push(frame)
+    np.testing.assert_allclose(a.heatmap, b.heatmap, rtol=1e-12)
+    np.testing.assert_allclose(a.heatmap, bandpass_energy(x[-60:], fs=30.0), rtol=1e-9)
+
+
+def test_colour_frames_and_reset():
+    rng = np.random.default_rng(3)
+    rgb = rng.integers(0, 256, (40, 3, 4, 3), dtype=np.uint8)
+    s = StreamingEnergy((3, 4), fs=30.0, window=30, band=(1.0, 5.0))
+    s.extend(rgb)
+    np.testing.assert_allclose(
+        s.heatmap, bandpass_energy(rgb[-30:], fs=30.0, band=(1.0, 5.0)), rtol=1e-9
+    )
+    s.reset()
+    assert s.count == 0 and not s.ready
+    with pytest.raises(InputError, match="0 of 30 frames"):
+        _ = s.metric
+
+
+def test_dtype_upgrade_mid_stream():
+    x = _frames(80, dtype=np.uint8)
+    s = StreamingEnergy((3, 4), fs=30.0, window=60)
+    s.extend(x[:40])
+    y = x[40:].astype(np.float64) + 0.25
+    s.extend(y)
+    ref = bandpass_energy(np.concatenate([x[20:40].astype(float), y]), fs=30.0)
+    assert _rel(s.heatmap, ref) <= 1e-9
+
+
+def test_heatmap_is_read_only():
+    s = StreamingEnergy((3, 4), fs=30.0, window=20, band=(1.0, 5.0)).extend(_frames(20))
+    with pytest.raises(ValueError, match="read-only"):
+        s.heatmap[0, 0] = 1.0
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"window": 5}, "at least 13 frames"),
+        ({"window": 1}, ">= 2"),
+        ({"window": 60, "fs": 4.0}, "Nyquist"),
+        ({"window": 60, "band": (3.0, 2.0)}, "increasing"),
+        ({"window": 60, "resync_every": 0}, "resync_every"),
+    ],
+)
+def test_bad_construction(kwargs, match):
+    kw = {"fs": 30.0, **kwargs}
+    with pytest.raises(InputError, match=match):
+        StreamingEnergy((3, 4), **kw)
+
+
+def test_bad_shape_and_frames():
+    with pytest.raises(InputError, match="shape"):
+        StreamingEnergy((0, 4), fs=30.0, window=60)
+    s = StreamingEnergy((3, 4), fs=30.0, window=60)
+    with pytest.raises(InputError, match="expected"):
+        s.push(np.zeros((4, 3)))
+    with pytest.raises(InputError, match="non-finite"):
+        s.push(np.full((3, 4), np.nan))
+    assert s.count == 0
