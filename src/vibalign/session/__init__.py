@@ -1,6 +1,26 @@
 """Sessions: the results object, crash-safe recording and replay."""
 
+from ._h5 import (
+    FORMAT_VERSION,
+    H5SessionWriter,
+    SessionFile,
+    check_writable,
+    environment_meta,
+    open_session,
+    read_session,
+)
 from ._records import Acquisition, SessionSink
 from ._session import Session
 
-__all__ = ["Acquisition", "Session", "SessionSink"]
+__all__ = [
+    "FORMAT_VERSION",
+    "Acquisition",
+    "H5SessionWriter",
+    "Session",
+    "SessionFile",
+    "SessionSink",
+    "check_writable",
+    "environment_meta",
+    "open_session",
+    "read_session",
+]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import numpy as np
@@ -28,6 +29,8 @@ class Session:
         self.acquisitions: list[Acquisition] = []
         self.status: str = "running"
         self.message: str = ""
+        self.notes: str | dict[str, Any] = self.meta.get("notes", "")
+        self.format_version: str | None = None
 
     # -- SessionSink -------------------------------------------------------------------
     def begin(self, meta: dict[str, Any], config: dict[str, Any]) -> None:
@@ -72,3 +75,74 @@ class Session:
     @property
     def frames_used(self) -> int:
         return sum(len(a.frames) for a in self.acquisitions if a.frames is not None)
+
+    # -- files and figures ---------------------------------------------------------------
+    def save(
+        self,
+        path: str | os.PathLike,
+        *,
+        keep_frames: bool = True,
+        compression: str | None = "gzip",
+        overwrite: bool = False,
+    ) -> None:
+        """Write the session to an HDF5 file (layout: ``docs/session-format.md``).
+
+        Parameters
+        ----------
+        path : str or Path
+            The ``.h5`` file to create.
+        keep_frames : bool
+            Store the raw frames (needed by :func:`~vibalign.session.replay_session`).
+        compression : {"gzip", "lzf", None}
+        overwrite : bool
+            Replace an existing file instead of refusing.
+        """
+        from ._h5 import H5SessionWriter
+
+        w = H5SessionWriter(
+            path,
+            notes=self.notes or None,
+            keep_frames=keep_frames,
+            compression=compression,
+            overwrite=overwrite,
+            fsync=False,
+        )
+        w.begin(self.meta, self.config)
+        try:
+            for acq in self.acquisitions:
+                w.add(acq)
+        except BaseException as exc:
+            w.end("error", f"save interrupted: {exc}".splitlines()[0])
+            raise
+        w.end(self.status, self.message)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, *, frames: bool = True) -> Session:
+        """Read a session file written by :meth:`save` or ``H5SessionWriter``.
+
+        A file whose writer died is read up to its last completed acquisition; its
+        ``status`` is then ``"running"`` and ``complete`` False.
+
+        Raises
+        ------
+        SessionFormatError
+            Not a session file, or one written by a newer layout version.
+        """
+        from ._h5 import read_session
+
+        return read_session(path, frames=frames)
+
+    def plot(self, *, fig=None):
+        """The session figure: energy, position, commands and states per acquisition.
+
+        Returns
+        -------
+        fig : matplotlib.figure.Figure
+        """
+        from ._plot import plot_session
+
+        return plot_session(self, fig=fig)
+
+    @property
+    def timestamps(self) -> np.ndarray:
+        return np.array([a.timestamp for a in self.acquisitions], dtype=float)
