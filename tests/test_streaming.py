@@ -33,8 +33,9 @@ def test_streamed_equals_one_shot_at_every_push(dtype, window, band):
         assert s.ready == (i + 1 >= window)
         if s.ready:
             ref = bandpass_energy(x[i + 1 - window : i + 1], fs=30.0, band=band)
+            assert s.metric == pytest.approx(float(ref.mean()), rel=1e-6)  # before heatmap
             assert _rel(s.heatmap, ref) <= 1e-6
-            assert s.metric == pytest.approx(float(ref.mean()), rel=1e-6)
+            assert s.metric == pytest.approx(float(ref.mean()), rel=1e-6)  # cached heatmap
             assert s.start == i + 1 - window
 
 

@@ -195,8 +195,12 @@ class StreamingEnergy:
         """(H, W) ndarray of float64: band energy of the last ``window`` frames."""
         self._require_ready()
         if self._heat is None:
-            power = self._re**2 + self._im**2
-            heat = (self._weights @ power) / self.window
+            heat = np.zeros(self._re.shape[1])
+            tmp = np.empty_like(heat)
+            for i, wk in enumerate(self._weights / self.window):
+                np.multiply(self._re[i], self._re[i], out=tmp)
+                tmp += self._im[i] ** 2
+                heat += wk * tmp if wk != 1.0 else tmp
             heat = heat.reshape(self.shape)
             heat.flags.writeable = False
             self._heat = heat
@@ -204,8 +208,14 @@ class StreamingEnergy:
 
     @property
     def metric(self) -> float:
-        """E_avg (eq. 3) of the current heatmap."""
-        return float(self.heatmap.mean())
+        """E_avg (eq. 3) of the current heatmap (computed without forming it)."""
+        self._require_ready()
+        if self._heat is not None:
+            return float(self._heat.mean())
+        total = 0.0
+        for i, wk in enumerate(self._weights):
+            total += wk * (np.dot(self._re[i], self._re[i]) + np.dot(self._im[i], self._im[i]))
+        return float(total / (self.window * self._re.shape[1]))
 
     def __repr__(self) -> str:
         return (
