@@ -1,0 +1,41 @@
+"""Probe restoration: the paper's two-phase controller, its run loop and calibration.
+
+``step`` is a pure decision (no time, no I/O); ``restore`` drives any ProbeRobot,
+FrameSource and Vibrator with it and returns a :class:`vibalign.session.Session`.
+"""
+
+from ._calibrate import CalibrationResult, attenuation_model, calibrate, fit_attenuation
+from ._config import STRATEGIES, RestoreConfig, SafetyLimits, clip_move
+from ._controller import (
+    Command,
+    ControllerState,
+    Observation,
+    Phase,
+    initial_state,
+    parabolic_peak,
+    peak_estimate,
+    step,
+)
+from ._loop import axis_position, noise_floor, restore
+
+__all__ = [
+    "STRATEGIES",
+    "CalibrationResult",
+    "Command",
+    "ControllerState",
+    "Observation",
+    "Phase",
+    "RestoreConfig",
+    "SafetyLimits",
+    "attenuation_model",
+    "axis_position",
+    "calibrate",
+    "clip_move",
+    "fit_attenuation",
+    "initial_state",
+    "noise_floor",
+    "parabolic_peak",
+    "peak_estimate",
+    "restore",
+    "step",
+]

@@ -1,0 +1,238 @@
+"""Calibration: sweep offsets, fit the attenuation curve, derive Kp, E_max and T."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .._errors import InputError
+from .._types import Axis, ProbeMove
+from ..energy import bandpass_energy, energy_metric
+from ._config import RestoreConfig, clip_move
+from ._loop import axis_position
+
+__all__ = ["CalibrationResult", "attenuation_model", "calibrate", "fit_attenuation"]
+
+_DEFAULT_OFFSETS = {
+    Axis.TRANSLATION: (-3.0, -2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0, 3.0),
+    Axis.ROTATION: (-12.5, -7.5, -5.0, -2.5, 0.0, 2.5, 5.0, 7.5, 12.5),
+}
+
+
+def attenuation_model(x, floor, amplitude, center, width):
+    """Gaussian attenuation curve ``floor + amplitude * exp(-(x - center)^2 / (2 width^2))``.
+
+    Parameters
+    ----------
+    x : (N,) ndarray
+        Offsets (mm or deg).
+    floor, amplitude, center, width : float
+
+    Returns
+    -------
+    energy : (N,) ndarray
+    """
+    x = np.asarray(x, dtype=float)
+    return floor + amplitude * np.exp(-0.5 * ((x - center) / width) ** 2)
+
+
+def fit_attenuation(offsets, energies) -> dict[str, float]:
+    """Fit :func:`attenuation_model` to measured energies (scipy.optimize.curve_fit).
+
+    Parameters
+    ----------
+    offsets, energies : (N,) array_like
+        N >= 4 positions and their E_avg.
+
+    Returns
+    -------
+    params : dict
+        ``floor``, ``amplitude``, ``center``, ``width`` and ``rms`` (residual).
+    """
+    from scipy.optimize import curve_fit
+
+    x = np.asarray(offsets, dtype=float)
+    y = np.asarray(energies, dtype=float)
+    if x.shape != y.shape or x.ndim != 1 or x.size < 4:
+        raise InputError("fit_attenuation: need at least 4 (offset, energy) pairs of equal length")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        raise InputError("fit_attenuation: offsets and energies must be finite")
+    span = float(np.ptp(x)) or 1.0
+    i = int(np.argmax(y))
+    p0 = [float(y.min()), float(y.max() - y.min()) or 1.0, float(x[i]), span / 4]
+    lo = [0.0, 0.0, float(x.min()) - span, span / 100]
+    hi = [np.inf, np.inf, float(x.max()) + span, 4 * span]
+    p0[0] = min(max(p0[0], lo[0]), 1e300)
+    try:
+        popt, _ = curve_fit(attenuation_model, x, y, p0=p0, bounds=(lo, hi), maxfev=10000)
+    except (RuntimeError, ValueError) as exc:
+        raise InputError(f"fit_attenuation: the attenuation curve did not fit ({exc})") from None
+    rms = float(np.sqrt(np.mean((attenuation_model(x, *popt) - y) ** 2)))
+    return {
+        "floor": float(popt[0]),
+        "amplitude": float(popt[1]),
+        "center": float(popt[2]),
+        "width": float(popt[3]),
+        "rms": rms,
+    }
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    """What :func:`calibrate` measured and the configuration derived from it.
+
+    Attributes
+    ----------
+    config : RestoreConfig
+        ``kp``, ``e_max`` and ``threshold`` set from the measurements.
+    offsets, energies : (N,) ndarray
+        Measured sweep (offsets from the calibration's start pose).
+    repeat_energies : (R,) ndarray
+        Repeated windows at the start pose (repeatability).
+    fit : dict
+        :func:`fit_attenuation` parameters.
+    """
+
+    config: RestoreConfig
+    offsets: np.ndarray
+    energies: np.ndarray
+    repeat_energies: np.ndarray
+    fit: dict[str, float] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        c = self.config
+        return {
+            "axis": c.axis.value,
+            "kp": c.kp,
+            "e_max": c.e_max,
+            "threshold": c.threshold,
+            "fit": dict(self.fit),
+            "repeat_cv": float(np.std(self.repeat_energies) / np.mean(self.repeat_energies))
+            if self.repeat_energies.size and np.mean(self.repeat_energies) > 0
+            else math.nan,
+            "offsets": [float(v) for v in self.offsets],
+            "energies": [float(v) for v in self.energies],
+        }
+
+
+def derive_gains(fit: dict[str, float], repeat_energies, *, axis: Axis) -> dict[str, float]:
+    """Kp, E_max and T from a fitted curve and repeated energies at one pose.
+
+    ``E_max`` is the fitted peak (floor + amplitude).  ``Kp`` is the inverse of the mean
+    slope of the *normalised* curve between the peak and two widths out (axis units per
+    unit of normalised energy), so that ``Kp * dE`` after a step is about that step
+    where the curve is steepest, and smaller near the peak.  ``T`` is three standard
+    deviations of a difference of two windows, ``3 * sqrt(2) * std(E) / E_max``,
+    bounded to [0.01, 0.2].
+    """
+    e_max = fit["floor"] + fit["amplitude"]
+    width = fit["width"]
+    drop = fit["amplitude"] * (1.0 - math.exp(-2.0)) / e_max  # normalised, over 2 widths
+    kp = 2.0 * width / drop if drop > 0 else None
+    rep = np.asarray(repeat_energies, dtype=float)
+    std = float(np.std(rep, ddof=1)) if rep.size > 1 else 0.0
+    threshold = min(max(3.0 * math.sqrt(2.0) * std / e_max, 0.01), 0.2)
+    out = {"e_max": e_max, "threshold": threshold}
+    if kp is not None and math.isfinite(kp):
+        out["kp"] = kp
+    return out
+
+
+def calibrate(
+    robot,
+    source,
+    vibrator,
+    *,
+    axis: Axis | str = Axis.TRANSLATION,
+    offsets: Sequence[float] | None = None,
+    repeats: int = 4,
+    config: RestoreConfig | None = None,
+    sleep: Callable[[float], None] = time.sleep,
+    return_to_start: bool = True,
+) -> CalibrationResult:
+    """Sweep offsets around the current pose and derive a restoration configuration.
+
+    Parameters
+    ----------
+    robot, source, vibrator : ProbeRobot, FrameSource, Vibrator
+        The probe should start near the needle plane.
+    axis : Axis
+    offsets : sequence of float or None
+        Offsets from the current pose to visit (mm or deg); default a 9-point sweep
+        (+-3 mm or +-12.5 deg).
+    repeats : int
+        Windows taken at the start pose for the repeatability of E (>= 2).
+    config : RestoreConfig or None
+        Base configuration (window, band, limits...); its ``kp``, ``e_max`` and
+        ``threshold`` are replaced.
+    sleep : callable
+        Settle wait after each move.
+    return_to_start : bool
+        Move back to the start pose at the end.
+
+    Returns
+    -------
+    result : CalibrationResult
+    """
+    axis = Axis(axis)
+    base = config if config is not None else RestoreConfig(axis=axis)
+    if base.axis is not axis:
+        base = base.replace(axis=axis)
+    if repeats < 2:
+        raise InputError("calibrate: repeats must be >= 2 to measure repeatability")
+    offs = list(_DEFAULT_OFFSETS[axis] if offsets is None else offsets)
+    if len(offs) < 4:
+        raise InputError("calibrate: need at least 4 offsets to fit the attenuation curve")
+    travel = base.limits.max_travel(axis)
+    if any(abs(o) > travel for o in offs):
+        raise InputError(f"calibrate: offsets must stay within +-{travel:g} {axis.unit}")
+    started = False
+    if not vibrator.running:
+        vibrator.start(frequency_hz=base.vibration_hz, amplitude_deg=base.vibration_amplitude_deg)
+        started = True
+    start = robot.pose()
+
+    def measure() -> float:
+        batch = source.acquire(base.window_frames)
+        heat = bandpass_energy(batch.frames, fs=batch.fs, band=base.band)
+        return energy_metric(heat, roi=base.roi)
+
+    def go_to(target: float) -> None:
+        for _ in range(50):
+            pos = axis_position(robot.pose(), start, axis)
+            if abs(target - pos) < 1e-6:
+                return
+            sent, _ = clip_move(target - pos, pos, axis=axis, limits=base.limits)
+            if sent == 0.0:
+                return
+            robot.move(ProbeMove.along(axis, sent))
+            if base.settle_s:
+                sleep(base.settle_s)
+
+    try:
+        rep = np.array([measure() for _ in range(repeats)])
+        measured_x, measured_e = [], []
+        for off in sorted(offs):
+            go_to(off)
+            measured_x.append(axis_position(robot.pose(), start, axis))
+            measured_e.append(measure())
+        if return_to_start:
+            go_to(0.0)
+    except BaseException:
+        robot.stop()
+        raise
+    finally:
+        if started:
+            vibrator.stop()
+    x = np.array(measured_x)
+    e = np.array(measured_e)
+    fit = fit_attenuation(x, e)
+    gains = derive_gains(fit, rep, axis=axis)
+    kp = gains.get("kp", base.kp)
+    result_cfg = base.replace(kp=kp, e_max=gains["e_max"], threshold=gains["threshold"])
+    return CalibrationResult(config=result_cfg, offsets=x, energies=e, repeat_energies=rep, fit=fit)

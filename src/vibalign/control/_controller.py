@@ -1,0 +1,328 @@
+"""The restoration controller as a pure decision (paper section III, Algorithm 1).
+
+``state, command = step(state, Observation(energy=E, position=p))`` uses nothing but the
+observation and the configuration: no clock, no I/O, no randomness, so a recorded
+session can be replayed through it and must give the same commands.  See
+docs/algorithm.md for the paper's text and the interpretation taken here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+from dataclasses import dataclass
+
+from .._errors import InputError
+from ._config import RestoreConfig
+
+__all__ = [
+    "Command",
+    "ControllerState",
+    "Observation",
+    "Phase",
+    "initial_state",
+    "parabolic_peak",
+    "peak_estimate",
+    "step",
+]
+
+
+class Phase(enum.Enum):
+    """Where the controller is; the phase *before* an observation labels that observation."""
+
+    MEASURE_START = "measure_start"  # Phase 1: E0 at the start position
+    PROBE_STEP = "probe_step"  # Phase 1: E1 after the predefined step S
+    SEEK = "seek"  # Phase 2: proportional steps on the energy difference
+    REFINE = "refine"  # beyond the paper: parabolic refinement around the peak
+    DONE = "done"
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One acquisition as the controller sees it.
+
+    Parameters
+    ----------
+    energy : float
+        E_avg of the window (>= 0).
+    position : float
+        Measured displacement along the axis from the start pose (mm or deg).
+    """
+
+    energy: float
+    position: float
+
+
+@dataclass(frozen=True)
+class Command:
+    """What to do after an observation.
+
+    Attributes
+    ----------
+    move : float
+        Requested relative move along the axis (mm or deg), *before* safety clipping.
+    done : bool
+        True when the run is over (after making ``move``, which is then usually 0 or a
+        final move to the estimated peak).
+    status : str or None
+        Why the run ended ("converged", "max_iterations") when ``done``.
+    note : str
+        One human-readable word or phrase for displays ("probe step", "reverse"...).
+    """
+
+    move: float
+    done: bool = False
+    status: str | None = None
+    note: str = ""
+
+
+@dataclass(frozen=True)
+class ControllerState:
+    """Explicit, immutable controller state (see :func:`step`)."""
+
+    config: RestoreConfig
+    phase: Phase = Phase.MEASURE_START
+    iteration: int = 0
+    direction: int = 1
+    origin: float = 0.0
+    prev_energy: float | None = None
+    prev_position: float | None = None
+    e_max_seen: float = 0.0
+    history: tuple[tuple[float, float], ...] = ()
+    refinements: int = 0
+    status: str | None = None
+
+    @property
+    def e_ref(self) -> float:
+        """E_max used for normalisation and the low-energy filter."""
+        if self.config.e_max is not None:
+            return self.config.e_max
+        return self.e_max_seen
+
+    @property
+    def e_low(self) -> float:
+        """The low-energy filter E_avg,low."""
+        return self.config.low_energy_fraction * self.e_ref
+
+
+def initial_state(config: RestoreConfig) -> ControllerState:
+    """The state before the first acquisition."""
+    if not isinstance(config, RestoreConfig):
+        raise InputError("initial_state: config must be a RestoreConfig")
+    return ControllerState(config=config)
+
+
+def parabolic_peak(xs, ys, *, log: bool = True) -> float:
+    """Abscissa of the vertex of the parabola through three points.
+
+    Parameters
+    ----------
+    xs, ys : (3,) sequence of float
+        Positions (strictly increasing) and energies; the middle energy is the largest.
+    log : bool
+        Fit the parabola to ``log(y)`` (exact for a Gaussian peak).
+
+    Returns
+    -------
+    x : float
+        The vertex, clipped to ``[xs[0], xs[2]]``; ``xs[1]`` when the points are not
+        concave.
+    """
+    x1, x2, x3 = (float(v) for v in xs)
+    y = [float(v) for v in ys]
+    if log and min(y) > 0:
+        y = [math.log(v) for v in y]
+    y1, y2, y3 = y
+    denom = (x1 - x2) * (x1 - x3) * (x2 - x3)
+    if denom == 0:
+        return x2
+    a = (x3 * (y2 - y1) + x2 * (y1 - y3) + x1 * (y3 - y2)) / denom
+    b = (x3 * x3 * (y1 - y2) + x2 * x2 * (y3 - y1) + x1 * x1 * (y2 - y3)) / denom
+    if not a < 0:
+        return x2
+    xv = -b / (2 * a)
+    return min(max(xv, x1), x3)
+
+
+def _merged(history):
+    pts: dict[float, list[float]] = {}
+    for x, e in history:
+        pts.setdefault(round(x, 6), []).append(e)
+    xs = sorted(pts)
+    return xs, [sum(pts[x]) / len(pts[x]) for x in xs]
+
+
+def _bracket(history, e_low: float):
+    """The best visited position and its neighbours, when it is a strict local max."""
+    xs, es = _merged(history)
+    if len(xs) < 3:
+        return None
+    i = max(range(len(xs)), key=es.__getitem__)
+    if i == 0 or i == len(xs) - 1 or es[i] <= e_low:
+        return None
+    return xs[i - 1 : i + 2], es[i - 1 : i + 2]
+
+
+def peak_estimate(history, *, e_low: float = 0.0) -> float | None:
+    """Estimated peak position from visited ``(position, energy)`` pairs.
+
+    A least-squares parabola in log-energy through the best position, its two
+    neighbours (the bracket) and up to one more point on each side whose energy is at
+    least a quarter of the best (the log-Gaussian model holds near the peak only).
+    The vertex is clipped to the bracket.  ``None`` when the best position is not
+    bracketed by lower energies or is below ``e_low``.
+    """
+    xs, es = _merged(history)
+    if _bracket(history, e_low) is None:
+        return None
+    i = max(range(len(xs)), key=es.__getitem__)
+    idx = [i - 1, i, i + 1]
+    for j in (i - 2, i + 2):
+        if 0 <= j < len(xs) and es[j] >= 0.25 * es[i]:
+            idx.append(j)
+    x = [xs[j] for j in sorted(idx)]
+    y = [es[j] for j in sorted(idx)]
+    if len(x) == 3 or min(y) <= 0:
+        return parabolic_peak(
+            x[:3] if len(x) == 3 else xs[i - 1 : i + 2], y[:3] if len(y) == 3 else es[i - 1 : i + 2]
+        )
+    import numpy as np
+
+    a, b, _ = np.polyfit(np.asarray(x), np.log(np.asarray(y)), 2)
+    if not a < 0:
+        return xs[i]
+    return float(min(max(-b / (2 * a), xs[i - 1]), xs[i + 1]))
+
+
+def _done(state, obs, history, status, move=0.0, note=""):
+    new = dataclasses.replace(
+        state,
+        phase=Phase.DONE,
+        iteration=state.iteration + 1,
+        prev_energy=obs.energy,
+        prev_position=obs.position,
+        e_max_seen=max(state.e_max_seen, obs.energy),
+        history=history,
+        status=status,
+    )
+    return new, Command(move=move, done=True, status=status, note=note or status)
+
+
+def step(state: ControllerState, observation: Observation) -> tuple[ControllerState, Command]:
+    """Advance the controller by one observation.
+
+    Parameters
+    ----------
+    state : ControllerState
+        From :func:`initial_state` or the previous call.
+    observation : Observation
+        Energy and measured position of the window just acquired.
+
+    Returns
+    -------
+    state : ControllerState
+        The new state (the input is not modified).
+    command : Command
+        The requested move (before safety clipping) and whether the run is over.
+
+    Notes
+    -----
+    Phase 1 measures E0, steps by S and measures E1; the sign of ``E1 - E0`` gives the
+    direction.  Phase 2 moves by ``Kp * |dE|`` (clipped to ``[min_step, max_step]``)
+    with ``dE`` the difference between the current and the previous position, reversing
+    when the energy fell; it stops when ``|dE| < T`` and ``E > E_low`` and keeps moving
+    (by at least S) below the low-energy filter.  ``strategy="refine"`` adds a
+    parabolic refinement once the peak is bracketed.
+    """
+    cfg = state.config
+    if state.phase is Phase.DONE:
+        raise InputError("step: the controller is done; start again with initial_state(config)")
+    e = float(observation.energy)
+    p = float(observation.position)
+    if not (math.isfinite(e) and math.isfinite(p)) or e < 0:
+        raise InputError(
+            f"step: observation needs a finite energy >= 0 and a finite position, got {e}, {p}"
+        )
+    obs = Observation(energy=e, position=p)
+    history = (*state.history, (p, e))
+    e_max_seen = max(state.e_max_seen, e)
+    base = dataclasses.replace(
+        state,
+        iteration=state.iteration + 1,
+        prev_energy=e,
+        prev_position=p,
+        e_max_seen=e_max_seen,
+        history=history,
+    )
+    e_ref = cfg.e_max if cfg.e_max is not None else e_max_seen
+    e_low = cfg.low_energy_fraction * e_ref
+
+    def prop(diff: float) -> float:
+        return min(max(cfg.kp * abs(diff), cfg.min_step), cfg.max_step)
+
+    def last_call(new: ControllerState, cmd: Command):
+        if not cmd.done and new.iteration >= cfg.max_iterations:
+            return _done(state, obs, history, "max_iterations")
+        return new, cmd
+
+    if state.phase is Phase.MEASURE_START:
+        new = dataclasses.replace(base, phase=Phase.PROBE_STEP, origin=p, direction=1)
+        return last_call(new, Command(move=cfg.probe_step, note="probe step"))
+
+    # energy difference between the previous and the current position (gain > 0: better)
+    gain = e - float(state.prev_energy)
+    if cfg.normalize:
+        gain = gain / e_ref if e_ref > 0 else 0.0
+
+    if state.phase is Phase.PROBE_STEP:
+        direction = 1 if gain >= 0 else -1
+        mag = prop(gain)
+        if direction > 0:
+            move, note = mag, "direction found"
+        elif cfg.strategy == "refine":
+            # go back past the start by S, so that start +- S bracket a peak at the start
+            move, note = (state.origin - cfg.probe_step) - p, "reverse"
+            move = max(move, -cfg.max_step)
+        else:
+            move, note = -mag, "reverse"
+        new = dataclasses.replace(base, phase=Phase.SEEK, direction=direction)
+        return last_call(new, Command(move=move, note=note))
+
+    if state.phase is Phase.SEEK:
+        converged = abs(gain) < cfg.threshold and e > e_low
+        if cfg.strategy == "refine" and (converged or gain < 0):
+            target = peak_estimate(history, e_low=e_low)
+            if target is not None:
+                move = target - p
+                if abs(move) < cfg.min_step or cfg.refine_iterations == 0:
+                    if cfg.refine_iterations == 0:
+                        return _done(state, obs, history, "converged", move, "to peak")
+                    return _done(state, obs, history, "converged")
+                new = dataclasses.replace(base, phase=Phase.REFINE, refinements=1)
+                return last_call(new, Command(move=move, note="refine"))
+        if converged:
+            return _done(state, obs, history, "converged")
+        direction = state.direction
+        if abs(gain) < cfg.threshold:  # below the low-energy filter: keep moving
+            move, note = direction * max(cfg.probe_step, prop(gain)), "escape low energy"
+            move = max(min(move, cfg.max_step), -cfg.max_step)
+        else:
+            note = "proportional"
+            if gain < 0:
+                direction, note = -direction, "reverse"
+            move = direction * prop(gain)
+        new = dataclasses.replace(base, direction=direction)
+        return last_call(new, Command(move=move, note=note))
+
+    # Phase.REFINE
+    target = peak_estimate(history, e_low=e_low)
+    if target is None:
+        target = max(history, key=lambda h: h[1])[0]
+    move = target - p
+    if abs(move) < cfg.min_step:
+        return _done(state, obs, history, "converged")
+    if state.refinements >= cfg.refine_iterations:
+        return _done(state, obs, history, "converged", move, "to peak")
+    new = dataclasses.replace(base, refinements=state.refinements + 1)
+    return last_call(new, Command(move=move, note="refine"))
