@@ -1,0 +1,223 @@
+"""RemoteVibrator <-> VibratorServer over loopback TCP: protocol, refusals, watchdog."""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+
+import pytest
+
+from vibalign import ConfigError, DeviceError, VibratorFaultError
+from vibalign.hardware import Vibrator
+from vibalign.hardware.remote import PROTOCOL_VERSION, RemoteVibrator, VibratorServer
+
+
+class FakeVibrator(Vibrator):
+    def __init__(self, fail_start=False):
+        self.connected = False
+        self._running = False
+        self.f = 0.0
+        self.a = 0.0
+        self.stops = 0
+        self.fail_start = fail_start
+        self.lock = threading.Lock()
+
+    def connect(self):
+        self.connected = True
+
+    def close(self):
+        self.stop()
+        self.connected = False
+
+    @property
+    def is_connected(self):
+        return self.connected
+
+    @property
+    def running(self):
+        return self._running
+
+    @property
+    def frequency_hz(self):
+        return self.f
+
+    @property
+    def amplitude_deg(self):
+        return self.a
+
+    def start(self, *, frequency_hz=2.0, amplitude_deg=10.0):
+        if self.fail_start:
+            raise OSError("serial port vanished")
+        self._running, self.f, self.a = True, frequency_hz, amplitude_deg
+
+    def stop(self):
+        with self.lock:
+            self.stops += 1
+            self._running = False
+
+
+def _wait(cond, timeout=5.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+@pytest.fixture
+def served():
+    servers = []
+
+    def make(vib=None, **kw):
+        vib = vib or FakeVibrator()
+        srv = VibratorServer(vib, port=0, **kw).start()
+        servers.append(srv)
+        return srv, vib
+
+    yield make
+    for s in servers:
+        s.shutdown()
+
+
+class RawClient:
+    def __init__(self, addr):
+        self.sock = socket.create_connection(addr, timeout=5)
+        self.f = self.sock.makefile("rb")
+
+    def send(self, raw: bytes):
+        self.sock.sendall(raw)
+        line = self.f.readline()
+        return json.loads(line) if line else None
+
+    def req(self, op, rid=1, **args):
+        msg = {"v": PROTOCOL_VERSION, "id": rid, "op": op}
+        if args:
+            msg["args"] = args
+        return self.send((json.dumps(msg) + "\n").encode())
+
+    def close(self):
+        self.f.close()
+        self.sock.close()
+
+
+def test_remote_start_stop_roundtrip(served):
+    srv, vib = served()
+    host, port = srv.address
+    assert host == "127.0.0.1"  # loopback unless told otherwise
+    rv = RemoteVibrator(host, port)
+    assert isinstance(rv, Vibrator)
+    with rv:
+        assert rv.is_connected and rv.server_info["protocol"] == PROTOCOL_VERSION
+        rv.start(frequency_hz=2.5, amplitude_deg=8.0)
+        assert vib.running and vib.f == 2.5 and vib.a == 8.0
+        assert rv.running and rv.frequency_hz == 2.5 and rv.amplitude_deg == 8.0
+        rv.stop()
+        assert not vib.running and not rv.running
+        with pytest.raises(ConfigError, match="amplitude_deg"):
+            rv.start(amplitude_deg=90.0)
+        assert not vib.running
+    assert not rv.is_connected
+
+
+def test_heartbeat_keeps_motor_running_and_silence_stops_it(served):
+    srv, vib = served(watchdog_s=0.3)
+    rv = RemoteVibrator(*srv.address, heartbeat_s=0.05)
+    rv.connect()
+    rv.start()
+    time.sleep(0.9)  # three watchdog periods with heartbeats
+    assert vib.running and srv.watchdog_trips == 0
+    rv.close()
+
+    raw = RawClient(srv.address)  # a PC that goes silent after start
+    assert raw.req("start")["ok"]
+    assert vib.running
+    assert _wait(lambda: not vib.running)
+    assert srv.watchdog_trips == 1
+    st = raw.req("status", rid=2)["result"]
+    assert st["running"] is False and st["stopped_by"] == "watchdog"
+    raw.close()
+
+
+def test_disconnect_stops_motor(served):
+    srv, vib = served(watchdog_s=30.0)
+    raw = RawClient(srv.address)
+    assert raw.req("start", frequency_hz=2.0, amplitude_deg=10.0)["ok"]
+    raw.close()
+    assert _wait(lambda: not vib.running)
+
+
+@pytest.mark.parametrize(
+    ("raw", "code"),
+    [
+        (b"not json\n", "malformed"),
+        (b"[1, 2]\n", "malformed"),
+        (b'{"v": 1, "op": "status"}\n', "malformed"),
+        (b'{"v": 1, "id": true, "op": "status"}\n', "malformed"),
+        (b'{"v": 2, "id": 3, "op": "status"}\n', "version"),
+        (b'{"v": 1, "id": 3, "op": "spin"}\n', "unknown_op"),
+        (b'{"v": 1, "id": 3, "op": "start", "args": []}\n', "bad_args"),
+        (b'{"v": 1, "id": 3, "op": "start", "args": {"frequency_hz": "2"}}\n', "bad_args"),
+        (b'{"v": 1, "id": 3, "op": "start", "args": {"frequency_hz": -1}}\n', "bad_args"),
+        (b'{"v": 1, "id": 3, "op": "start", "args": {"speed": 1}}\n', "bad_args"),
+        (b"\xff\xfe\n", "malformed"),
+    ],
+)
+def test_malformed_requests_are_refused(served, raw, code):
+    srv, vib = served()
+    c = RawClient(srv.address)
+    rep = c.send(raw)
+    assert rep["ok"] is False and rep["error"]["code"] == code
+    assert not vib.running
+    # the connection survives a refused request
+    assert c.req("status", rid=9)["ok"] is True
+    c.close()
+
+
+def test_overlong_line_closes_connection(served):
+    srv, _ = served()
+    c = RawClient(srv.address)
+    rep = c.send(b"x" * 10000)
+    assert rep["error"]["code"] == "malformed"
+    assert c.f.readline() == b""
+    c.close()
+
+
+def test_second_client_is_busy(served):
+    srv, _ = served()
+    first = RemoteVibrator(*srv.address)
+    first.connect()
+    second = RemoteVibrator(*srv.address)
+    with pytest.raises(DeviceError, match="busy"):
+        second.connect()
+    second.close()
+    first.close()
+
+
+def test_device_failure_is_reported(served):
+    srv, vib = served(FakeVibrator(fail_start=True))
+    rv = RemoteVibrator(*srv.address)
+    rv.connect()
+    with pytest.raises(VibratorFaultError, match="vanished"):
+        rv.start()
+    assert vib.stops >= 1
+    rv.close()
+
+
+def test_lost_server_is_a_fault(served):
+    srv, _ = served()
+    rv = RemoteVibrator(*srv.address, heartbeat_s=None)
+    rv.connect()
+    srv.shutdown()
+    with pytest.raises(VibratorFaultError):
+        rv.start()
+    rv.close()
+    with pytest.raises(DeviceError, match="cannot reach"):
+        RemoteVibrator("127.0.0.1", srv.port or 1, timeout_s=0.5).connect()
+
+
+def test_bad_server_config():
+    with pytest.raises(ConfigError, match="watchdog_s"):
+        VibratorServer(FakeVibrator(), watchdog_s=0)
