@@ -10,12 +10,15 @@ from ._h5 import (
     read_session,
 )
 from ._records import Acquisition, SessionSink
+from ._replay import ReplayFrameSource, ReplayReport, replay_session
 from ._session import Session
 
 __all__ = [
     "FORMAT_VERSION",
     "Acquisition",
     "H5SessionWriter",
+    "ReplayFrameSource",
+    "ReplayReport",
     "Session",
     "SessionFile",
     "SessionSink",
@@ -23,4 +26,5 @@ __all__ = [
     "environment_meta",
     "open_session",
     "read_session",
+    "replay_session",
 ]

@@ -1,0 +1,127 @@
+"""Replay: recorded frames as a FrameSource, energies and decisions recomputed."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+from _session_helpers import FakeWorld, restored_session, synthetic_acquisition
+
+from vibalign import FrameBatch, FrameTimeoutError, InputError
+from vibalign.control import RestoreConfig, restore
+from vibalign.hardware import FrameSource
+from vibalign.session import ReplayFrameSource, Session, replay_session
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    p = tmp_path_factory.mktemp("rec") / "restored.h5"
+    s = restored_session(p)
+    assert s.status == "converged" and len(s) >= 4
+    return p, s
+
+
+def test_replay_reproduces_energies_and_decisions(recorded):
+    p, s = recorded
+    r = replay_session(p)
+    assert r.energies_match is True and r.decisions_match is True and r.ok
+    np.testing.assert_array_equal(r.energies_replayed, s.energies)  # bit for bit
+    assert [d["move_replayed"] for d in r.decisions] == list(s.commands[: len(r.decisions), 0])
+    assert r.energy_differences == [] and r.decision_differences == []
+    assert r.to_dict()["acquisitions"] == len(s)
+
+
+def test_replay_lists_tampered_energy(recorded, tmp_path):
+    p, _ = recorded
+    q = tmp_path / "tampered.h5"
+    q.write_bytes(p.read_bytes())
+    with h5py.File(q, "r+") as f:
+        f["acquisitions/energy"][2] = f["acquisitions/energy"][2] * (1 + 1e-12)
+    r = replay_session(q)
+    assert r.energies_match is False and not r.ok
+    assert [d["index"] for d in r.energy_differences] == [2]
+    assert r.energy_differences[0]["difference"] != 0.0
+    # the controller sees the recomputed energies, so the decisions still match
+    assert r.decisions_match is True
+
+
+def test_replay_under_other_config_shows_other_commands(recorded):
+    p, _ = recorded
+    base = RestoreConfig.from_dict(Session.load(p, frames=False).config)
+    r = replay_session(p, config=base.replace(kp=base.kp / 4))
+    assert r.config_override and r.energies_match
+    assert r.decisions_match is False and r.ok  # differences expected under another config
+    diff = r.decision_differences
+    assert diff and diff[0]["state_recorded"] == "probe_step"  # first proportional step
+    assert abs(diff[0]["move_replayed"]) < abs(diff[0]["move_recorded"])
+
+
+def test_replay_config_from_toml(recorded, tmp_path):
+    p, _ = recorded
+    cfg = RestoreConfig.from_dict(Session.load(p, frames=False).config)
+    toml = cfg.to_toml(tmp_path / "same.toml")
+    r = replay_session(p, config=toml)
+    assert r.decisions_match is True
+
+
+def test_raw_recording_has_no_decisions(tmp_path):
+    s = Session({}, {"band": [1.5, 2.5]})
+    for i in range(3):
+        a = synthetic_acquisition(i)
+        a.state = ""
+        s.add(a)
+    s.end("ok")
+    s.save(tmp_path / "raw.h5")
+    r = replay_session(tmp_path / "raw.h5")
+    assert r.energies_match is True and r.decisions_match is None
+    assert any("raw recording" in n for n in r.notes)
+
+
+def test_replay_source_delivers_recorded_windows(recorded):
+    p, s = recorded
+    src = ReplayFrameSource(p)
+    assert isinstance(src, FrameSource)
+    with src:
+        assert src.frame_shape == (12, 16) and src.fs == 20.0
+        for a in s.acquisitions:
+            b = src.acquire(40)
+            np.testing.assert_array_equal(b.frames, a.frames.frames)
+            np.testing.assert_array_equal(b.timestamps, a.frames.timestamps)
+            assert b.meta["acquisition"] == a.index
+        with pytest.raises(FrameTimeoutError, match="replay ended"):
+            src.acquire(40)
+    assert not src.is_connected
+
+
+def test_restore_loop_runs_identically_on_replayed_frames(recorded):
+    p, s = recorded
+    world = FakeWorld()  # only its robot: the frames come from the recording
+    cfg = RestoreConfig.from_dict(Session.load(p, frames=False).config)
+    with ReplayFrameSource(p) as src:
+        again = restore(world.robot, src, world.vibrator, cfg, sleep=lambda _: None)
+    np.testing.assert_array_equal(again.energies, s.energies)
+    np.testing.assert_array_equal(again.commands, s.commands)
+    assert again.states == s.states and again.status == s.status
+
+
+def test_replay_source_from_memory_and_loop():
+    frames = np.arange(5 * 2 * 3, dtype=np.uint8).reshape(5, 2, 3)
+    src = ReplayFrameSource(FrameBatch(frames, 10.0), loop=True)
+    with pytest.raises(InputError, match="connect"):
+        src.acquire(1)
+    with src:
+        np.testing.assert_array_equal(src.acquire(3).frames, frames[:3])
+        np.testing.assert_array_equal(src.acquire(3).frames, frames[:3])  # looped
+        with pytest.raises(InputError, match="holds only 5"):
+            src.acquire(6)
+        with pytest.raises(InputError, match="positive integer"):
+            src.acquire(0)
+
+
+def test_replay_source_without_frames(tmp_path):
+    s = Session({}, {})
+    s.add(synthetic_acquisition(0))
+    s.end("ok")
+    s.save(tmp_path / "nf.h5", keep_frames=False)
+    with pytest.raises(InputError, match="holds no frames"):
+        ReplayFrameSource(tmp_path / "nf.h5").connect()
