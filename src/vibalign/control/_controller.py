@@ -279,6 +279,8 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
         direction = 1 if gain >= 0 else -1
         mag = prop(gain)
         if direction > 0:
+            if cfg.strategy == "refine":
+                mag = max(mag, cfg.probe_step)
             move, note = mag, "direction found"
         elif cfg.strategy == "refine":
             # go back past the start by S, so that start +- S bracket a peak at the start
@@ -301,17 +303,37 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
                     return _done(state, obs, history, "converged")
                 new = dataclasses.replace(base, phase=Phase.REFINE, refinements=1)
                 return last_call(new, Command(move=move, note="refine"))
-        if converged:
+        if converged and cfg.strategy == "paper":
             return _done(state, obs, history, "converged")
+        # strategy "refine" never stops on a slope: it goes on until the peak is bracketed
         direction = state.direction
-        if abs(gain) < cfg.threshold:  # below the low-energy filter: keep moving
-            move, note = direction * max(cfg.probe_step, prop(gain)), "escape low energy"
+        if e <= e_low:
+            # below the low-energy filter: never stop, move by at least S
+            xs, es = _merged(history)
+            i = max(range(len(xs)), key=es.__getitem__)
+            if gain < 0 and 0 < i < len(xs) - 1 and es[i] <= e_low:
+                # a local maximum below the filter lies behind: leave the explored
+                # interval on the side whose edge energy is higher
+                if es[0] >= es[-1]:
+                    target, direction = xs[0] - cfg.probe_step, -1
+                else:
+                    target, direction = xs[-1] + cfg.probe_step, 1
+                move, note = target - p, "escape local max"
+            else:
+                note = "escape low energy"
+                if gain < 0 and abs(gain) >= cfg.threshold:
+                    direction, note = -direction, "reverse"
+                move = direction * max(cfg.probe_step, prop(gain))
             move = max(min(move, cfg.max_step), -cfg.max_step)
         else:
             note = "proportional"
             if gain < 0:
                 direction, note = -direction, "reverse"
-            move = direction * prop(gain)
+            mag = prop(gain)
+            if cfg.strategy == "refine":
+                # never creep: steps of at least S until the peak is bracketed
+                mag = min(max(mag, cfg.probe_step), cfg.max_step)
+            move = direction * mag
         new = dataclasses.replace(base, direction=direction)
         return last_call(new, Command(move=move, note=note))
 
