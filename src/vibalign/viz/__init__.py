@@ -1,0 +1,27 @@
+"""Pictures: heatmap rendering and overlays, matplotlib figures, side-by-side videos."""
+
+from ._heatmap import (
+    DEFAULT_CMAP,
+    DEFAULT_QUANTILE,
+    heatmap_levels,
+    overlay_heatmap,
+    plot_heatmap,
+    render_heatmap,
+    save_png,
+    to_rgb8,
+)
+from ._video import SideBySideVideoWriter, compose_side_by_side, write_side_by_side_video
+
+__all__ = [
+    "DEFAULT_CMAP",
+    "DEFAULT_QUANTILE",
+    "SideBySideVideoWriter",
+    "compose_side_by_side",
+    "heatmap_levels",
+    "overlay_heatmap",
+    "plot_heatmap",
+    "render_heatmap",
+    "save_png",
+    "to_rgb8",
+    "write_side_by_side_video",
+]
