@@ -281,6 +281,9 @@ def test_bag_dispatch_guarded(tmp_path, monkeypatch):
     p.write_bytes(b"")
     import sys
 
+    import vibalign.io
+
     monkeypatch.setitem(sys.modules, "vibalign.io._bags", None)  # as if not installed
+    monkeypatch.delattr(vibalign.io, "_bags", raising=False)
     with pytest.raises(InputError, match="ROS bags"):
         read_frames(p)

@@ -1,9 +1,247 @@
-"""Commands of this group (filled in by the issue that owns it)."""
+"""``vibalign energy``: the vibration-energy metric (and pictures) of a recorded input."""
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+from typing import Annotated
+
 import typer
+
+from .._errors import InputError
+from ._common import echo_json, user_errors, warn
+
+__all__ = ["energy", "register"]
+
+JITTER_WARN = 0.10  # warn when a frame interval deviates more than 10 % from the median
+PROGRESS_MIN_WINDOWS = 20  # show a progress bar from this many windows/frames of work
+
+
+def _progress(total: int, description: str):
+    """A rich progress bar on stderr (only on a terminal and for long jobs), else None."""
+    if total < PROGRESS_MIN_WINDOWS or not sys.stderr.isatty():
+        return None
+    from rich.console import Console
+    from rich.progress import Progress
+
+    return Progress(console=Console(stderr=True), transient=True), description
+
+
+def _check_out(path: Path | None, option: str) -> None:
+    if path is not None and not Path(path).parent.exists():
+        raise InputError(f"{option} {path}: folder {Path(path).parent} does not exist")
+
+
+def _windows(n_frames: int, window: int | None, hop: int | None) -> list[int]:
+    if window is None:
+        if hop is not None:
+            raise InputError("--hop needs --window (the window length in frames)")
+        return []
+    if window < 2:
+        raise InputError(f"--window must be at least 2 frames, got {window}")
+    if hop is None:
+        hop = window
+    if hop < 1:
+        raise InputError(f"--hop must be at least 1 frame, got {hop}")
+    if window > n_frames:
+        raise InputError(
+            f"--window {window} is longer than the input ({n_frames} frames); "
+            f"use at most {n_frames}"
+        )
+    return list(range(0, n_frames - window + 1, hop))
+
+
+def _run_live(device, *, window, hop, band, roi, video, fps, json_output) -> None:
+    try:
+        from ..io import _live
+    except ModuleNotFoundError as exc:
+        if exc.name and exc.name.endswith("io._live"):
+            raise InputError(
+                "--live needs vibalign.io._live, which this install lacks; update vibalign"
+            ) from None
+        raise InputError(f'--live needs {exc.name}: pip install "vibalign[video]"') from None
+    window = 60 if window is None else window
+    _live.live_energy(
+        device,
+        window=window,
+        hop=window if hop is None else hop,
+        band=band,
+        roi=roi,
+        video=video,
+        fps=fps,
+        json_output=json_output,
+    )
+
+
+@user_errors
+def energy(
+    input: Annotated[
+        Path | None,
+        typer.Argument(
+            help="Video, image folder, .npy/.npz, .h5, DICOM cine or ROS bag.",
+            show_default=False,
+        ),
+    ] = None,
+    fps: Annotated[
+        float | None,
+        typer.Option("--fps", help="Frame rate in Hz (overrides the file's; needed for .npy)."),
+    ] = None,
+    band: Annotated[
+        tuple[float, float],
+        typer.Option("--band", help="Frequency band LO HI in Hz (open interval)."),
+    ] = (1.5, 2.5),
+    inclusive: Annotated[
+        bool, typer.Option("--inclusive", help="Count bins lying exactly on a band edge.")
+    ] = False,
+    roi: Annotated[
+        tuple[int, int, int, int] | None,
+        typer.Option("--roi", help="Region X Y W H in pixels (e.g. the ultrasound sector)."),
+    ] = None,
+    window: Annotated[
+        int | None,
+        typer.Option("--window", help="Also give one metric per window of this many frames."),
+    ] = None,
+    hop: Annotated[
+        int | None,
+        typer.Option("--hop", help="Frames between window starts (default: the window)."),
+    ] = None,
+    heatmap: Annotated[
+        Path | None,
+        typer.Option("--heatmap", help="Write the heatmap of the whole input as PNG."),
+    ] = None,
+    overlay: Annotated[
+        bool, typer.Option("--overlay", help="Blend the --heatmap over the middle frame.")
+    ] = False,
+    video: Annotated[
+        Path | None,
+        typer.Option(
+            "--video", help="Write an MP4: B-mode | heatmap of the last --window frames (or 2 s)."
+        ),
+    ] = None,
+    dataset: Annotated[str | None, typer.Option("--dataset", help="HDF5 dataset path.")] = None,
+    topic: Annotated[str | None, typer.Option("--topic", help="ROS image topic (bags).")] = None,
+    live: Annotated[
+        str | None,
+        typer.Option("--live", help="Read a live capture device (index or path), not INPUT."),
+    ] = None,
+    json_output: Annotated[
+        bool, typer.Option("--json", help="Print exactly one JSON object on stdout.")
+    ] = False,
+) -> None:
+    """Vibration-energy metric E_avg (paper eq. 3) of a recorded input."""
+    from ..energy import (
+        StreamingEnergy,
+        bandpass_energy,
+        energy_metric,
+        frame_interval_jitter,
+        min_frames,
+        validate_band,
+    )
+
+    band = validate_band(band)
+    _check_out(heatmap, "--heatmap")
+    _check_out(video, "--video")
+    if live is not None:
+        if input is not None:
+            raise InputError("give either INPUT or --live DEVICE, not both")
+        _run_live(
+            live,
+            window=window,
+            hop=hop,
+            band=band,
+            roi=roi,
+            video=video,
+            fps=fps,
+            json_output=json_output,
+        )
+        return
+    if input is None:
+        raise InputError("missing INPUT: give a recording (video, folder, .npy, ...) or --live")
+
+    from ..io import read_frames
+
+    batch = read_frames(input, fps=fps, roi=roi, dataset=dataset, topic=topic)
+    frames, fs = batch.frames, batch.fs
+    validate_band(band, fs=fs)
+    n = frames.shape[0]
+    if batch.timestamps is not None:
+        jitter = frame_interval_jitter(batch.timestamps)
+        if jitter > JITTER_WARN:
+            warn(
+                f"frame intervals jitter by {100 * jitter:.0f} % (> 10 %): the band is "
+                "approximate; resample first (vibalign.energy.resample_uniform)"
+            )
+    starts = _windows(n, window, hop)
+
+    heat = bandpass_energy(frames, fs=fs, band=band, inclusive=inclusive)
+    metric = energy_metric(heat)
+
+    results = []
+    bar = _progress(len(starts), "windows")
+    if bar is not None:
+        progress, desc = bar
+        with progress:
+            task = progress.add_task(desc, total=len(starts))
+            for s in starts:
+                h = bandpass_energy(frames[s : s + window], fs=fs, band=band, inclusive=inclusive)
+                results.append({"start": int(s), "metric": energy_metric(h)})
+                progress.advance(task)
+    else:
+        for s in starts:
+            h = bandpass_energy(frames[s : s + window], fs=fs, band=band, inclusive=inclusive)
+            results.append({"start": int(s), "metric": energy_metric(h)})
+
+    if heatmap is not None:
+        from ..viz import overlay_heatmap, render_heatmap, save_png
+
+        rgb = overlay_heatmap(frames[n // 2], heat) if overlay else render_heatmap(heat)
+        save_png(heatmap, rgb)
+
+    if video is not None:
+        from ..viz import SideBySideVideoWriter
+
+        vw = window if window is not None else min(n, max(min_frames(fs, band), round(2 * fs)))
+        stream = StreamingEnergy(frames.shape[1:], fs=fs, window=vw, band=band, inclusive=inclusive)
+        bar = _progress(n, "video")
+        with SideBySideVideoWriter(video, fs=fs) as writer:
+            if bar is not None:
+                progress, desc = bar
+                with progress:
+                    task = progress.add_task(desc, total=n)
+                    for f in frames:
+                        if stream.push(f).ready:
+                            writer.write(f, stream.heatmap, stream.metric)
+                        progress.advance(task)
+            else:
+                for f in frames:
+                    if stream.push(f).ready:
+                        writer.write(f, stream.heatmap, stream.metric)
+
+    if json_output:
+        echo_json(
+            {
+                "metric": metric,
+                "fs": float(fs),
+                "frames": int(n),
+                "band": [band[0], band[1]],
+                "windows": results,
+            }
+        )
+        return
+    h, w = frames.shape[1:]
+    print(f"input   {batch.meta.get('path', input)}: {n} frames of {h}x{w} at {fs:g} Hz")
+    print(f"band    {band[0]:g}-{band[1]:g} Hz")
+    print(f"E_avg   {metric:.6g}")
+    if results:
+        print(f"windows of {window} frames (start: E_avg)")
+        for r in results:
+            print(f"  {r['start']:>6d}: {r['metric']:.6g}")
+    if heatmap is not None:
+        print(f"heatmap {heatmap}")
+    if video is not None:
+        print(f"video   {video}")
 
 
 def register(app: typer.Typer) -> None:
-    """Add this group's commands to ``app``."""
+    """Add ``vibalign energy`` to ``app``."""
+    app.command("energy")(energy)
