@@ -250,3 +250,18 @@ def test_frame_interval_jitter():
     ts = np.delete(ts, 5)  # a dropped frame doubles one interval
     assert frame_interval_jitter(ts) == pytest.approx(1.0)
     assert frame_interval_jitter([0.0, 1.0]) == 0.0
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32, np.uint8])
+def test_matmul_and_rfft_routes_agree(monkeypatch, dtype):
+    from vibalign.energy import _core
+
+    rng = np.random.default_rng(7)
+    x = np.clip(rng.normal(100, 30, (64, 5, 70)), 0, 255).astype(dtype)  # several chunks
+    monkeypatch.setattr(_core, "_CHUNK_ELEMENTS", 64 * 64)
+    monkeypatch.setattr(_core, "_MATMUL_BINS_PER_LOG2T", 1e9)
+    a = bandpass_energy(x, fs=30.0, band=(0.5, 9.0))
+    monkeypatch.setattr(_core, "_MATMUL_BINS_PER_LOG2T", 0.0)
+    b = bandpass_energy(x, fs=30.0, band=(0.5, 9.0))
+    ref = bandpass_energy(x, fs=30.0, band=(0.5, 9.0), method="reference")
+    assert _rel(a, ref) < 1e-12 and _rel(b, ref) < 1e-12

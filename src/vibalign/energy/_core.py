@@ -36,12 +36,15 @@ _LUMA_RGB = (0.299, 0.587, 0.114)
 # A band edge closer than this (relative) to a bin frequency counts as "on the bin".
 _EDGE_RTOL = 1e-9
 
-# Above this many in-band bins the fast method uses an rfft instead of the matrix product
-# (measured with benchmarks/bench_energy.py: the product wins by far for narrow bands).
-_MATMUL_MAX_BINS = 48
+# The fast method uses the matrix product while the band has at most
+# _MATMUL_BINS_PER_LOG2T * log2(T) bins, else an rfft (measured with
+# benchmarks/bench_energy.py --crossover rows: at T = 60 the product still wins with 24 bins,
+# at T = 600 the two cost the same near 65 bins).
+_MATMUL_BINS_PER_LOG2T = 6.0
 
-# Pixels per chunk when converting non-float64 input to float64 (stays in cache).
-_CHUNK_PIXELS = 4096
+# Elements (T * pixels) per chunk when converting non-float64 input to float64: about
+# 2 MB of float64, which stays in cache (4096 pixels at T = 60).
+_CHUNK_ELEMENTS = 4096 * 60
 
 
 def validate_band(band, *, fs: float | None = None) -> tuple[float, float]:
@@ -222,10 +225,11 @@ def _project(x2d: np.ndarray, mat: np.ndarray) -> np.ndarray:
     if x2d.dtype == np.float64:
         return mat @ x2d
     n_pix = x2d.shape[1]
+    step = max(64, _CHUNK_ELEMENTS // x2d.shape[0])
     out = np.empty((mat.shape[0], n_pix))
-    buf = np.empty((x2d.shape[0], _CHUNK_PIXELS))
-    for a in range(0, n_pix, _CHUNK_PIXELS):
-        b = min(a + _CHUNK_PIXELS, n_pix)
+    buf = np.empty((x2d.shape[0], min(step, n_pix)))
+    for a in range(0, n_pix, step):
+        b = min(a + step, n_pix)
         chunk = buf[:, : b - a]
         np.copyto(chunk, x2d[:, a:b], casting="unsafe")
         np.matmul(mat, chunk, out=out[:, a:b])
@@ -236,7 +240,7 @@ def _energy_fast(x: np.ndarray, bins: np.ndarray) -> np.ndarray:
     t, h, w = x.shape
     x2d = x.reshape(t, h * w)
     weights = _bin_weights(bins, t)
-    if bins.size <= _MATMUL_MAX_BINS:
+    if bins.size <= _MATMUL_BINS_PER_LOG2T * math.log2(t):
         proj = _project(x2d, dft_matrix(bins, t))  # (2K, H*W): Re X_k, -Im X_k
         k = bins.size
         power = proj[:k] ** 2 + proj[k:] ** 2

@@ -1,0 +1,191 @@
+"""Speed of the vibration-energy heatmap (issue 2, section 7).
+
+Measures, side by side in one run, at T = 60 frames of 480 x 640 (float32 and uint8
+input): the literal reference method (FFT, mask, inverse FFT), the fast method
+(restricted DFT as one float64 matrix product), the memory floor (one ``numpy.sum`` pass
+over the same array) and the ``StreamingEnergy`` cost per pushed frame (window 60).
+Also the crossover between the matrix product and an rfft as the band widens, which sets
+``_MATMUL_MAX_BINS``.
+
+Writes ``benchmarks/results/energy.json`` and prints a table.  Timings are medians over
+``--repeats`` runs; on a shared machine run it when the load is low (``uptime``).
+
+    python benchmarks/bench_energy.py [--repeats 5] [--no-crossover]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from vibalign.energy import StreamingEnergy, _core, band_bins, bandpass_energy
+
+T, H, W, FS, BAND = 60, 480, 640, 30.0, (1.5, 2.5)
+TARGETS = {"fast_vs_reference": 20.0, "fast_vs_floor": 3.0, "stream_ms_per_frame": 2.0}
+
+
+def _median_ms(fn, repeats: int) -> float:
+    fn()  # warm-up (page faults, caches, FFT plans)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(times))
+
+
+def _frames(dtype, *, t=T, h=H, w=W, seed=0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    n = np.arange(t) / FS
+    x = rng.normal(120.0, 25.0, (t, h, w)).astype(np.float32)
+    x += (10.0 * np.sin(2 * np.pi * 2.0 * n)).astype(np.float32)[:, None, None]
+    if dtype == np.uint8:
+        return np.clip(x, 0, 255).astype(np.uint8)
+    return x.astype(dtype)
+
+
+def bench_batch(dtype, repeats: int) -> dict:
+    x = _frames(dtype)
+    ref_ms = _median_ms(
+        lambda: bandpass_energy(x, fs=FS, band=BAND, method="reference"), max(1, min(repeats, 3))
+    )
+    fast_ms = _median_ms(lambda: bandpass_energy(x, fs=FS, band=BAND), repeats)
+    floor_ms = _median_ms(lambda: np.sum(x), repeats)
+    a = bandpass_energy(x, fs=FS, band=BAND)
+    b = bandpass_energy(x, fs=FS, band=BAND, method="reference")
+    return {
+        "dtype": np.dtype(dtype).name,
+        "reference_ms": ref_ms,
+        "fast_ms": fast_ms,
+        "floor_ms": floor_ms,
+        "fast_vs_reference": ref_ms / fast_ms,
+        "fast_vs_floor": fast_ms / floor_ms,
+        "max_rel_diff": float(np.max(np.abs(a - b)) / np.max(np.abs(b))),
+        "bytes": int(x.nbytes),
+    }
+
+
+def bench_stream(dtype, repeats: int, pushes: int = 240) -> dict:
+    x = _frames(dtype, t=T + pushes, seed=1)
+    per_push, per_push_metric, worst = [], [], []
+    for _ in range(max(1, min(repeats, 3))):
+        s = StreamingEnergy((H, W), fs=FS, window=T, band=BAND)
+        s.extend(x[:T])
+        steps = []
+        t_all = time.perf_counter()
+        for f in x[T : T + pushes // 2]:
+            t0 = time.perf_counter()
+            s.push(f)
+            steps.append(time.perf_counter() - t0)
+        per_push.append((time.perf_counter() - t_all) / (pushes // 2))
+        t_all = time.perf_counter()
+        for f in x[T + pushes // 2 :]:
+            t0 = time.perf_counter()
+            s.push(f)
+            _ = s.metric
+            steps.append(time.perf_counter() - t0)
+        per_push_metric.append((time.perf_counter() - t_all) / (pushes - pushes // 2))
+        worst.append(max(steps))
+    t0 = time.perf_counter()
+    _ = s.heatmap
+    heat_ms = 1e3 * (time.perf_counter() - t0)
+    return {
+        "dtype": np.dtype(dtype).name,
+        "push_ms": 1e3 * float(np.median(per_push)),
+        "push_and_metric_ms": 1e3 * float(np.median(per_push_metric)),
+        "worst_push_ms": 1e3 * float(np.median(worst)),  # includes the once-per-window resync
+        "heatmap_ms": heat_ms,
+    }
+
+
+def bench_crossover(repeats: int) -> list[dict]:
+    """Matrix product vs rfft (both float64, chunked the same way) as K grows."""
+    h, w, t = 120, 160, 600
+    x = _frames(np.float32, t=t, h=h, w=w, seed=2).reshape(t, h * w)
+    rows = []
+    for hi in (2.5, 3.5, 5.0, 7.5, 10.0, 14.0):
+        bins = band_bins(t, FS, (1.5, hi))
+        mat = _core.dft_matrix(bins, t)
+        mm = _median_ms(lambda mat=mat: _core._project(x, mat), repeats)
+        rf = _median_ms(lambda: np.fft.rfft(x.astype(np.float64), axis=0), repeats)
+        rows.append(
+            {"T": t, "band": [1.5, hi], "bins": int(bins.size), "matmul_ms": mm, "rfft_ms": rf}
+        )
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--no-crossover", action="store_true")
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "energy.json"))
+    args = ap.parse_args()
+
+    load_before = os.getloadavg()
+    batch = [bench_batch(d, args.repeats) for d in (np.float32, np.uint8)]
+    stream = [bench_stream(d, args.repeats) for d in (np.uint8, np.float32)]
+    cross = [] if args.no_crossover else bench_crossover(args.repeats)
+    result = {
+        "shape": [T, H, W],
+        "fs": FS,
+        "band": list(BAND),
+        "repeats": args.repeats,
+        "targets": TARGETS,
+        "batch": batch,
+        "streaming": stream,
+        "crossover": cross,
+        "machine": {
+            "cpus": os.cpu_count(),
+            "platform": platform.platform(),
+            "python": platform.python_version(),
+            "numpy": np.__version__,
+            "loadavg_before": load_before,
+            "loadavg_after": os.getloadavg(),
+        },
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+
+    print(
+        f"T={T}, {H}x{W}, band {BAND} Hz at {FS:g} Hz; median of {args.repeats}; "
+        f"load {load_before[0]:.2f} -> {os.getloadavg()[0]:.2f}"
+    )
+    print(
+        f"{'input':8} {'reference':>10} {'fast':>8} {'floor':>8} {'ref/fast':>9} "
+        f"{'fast/floor':>10} {'max rel diff':>12}"
+    )
+    for r in batch:
+        print(
+            f"{r['dtype']:8} {r['reference_ms']:8.1f}ms {r['fast_ms']:6.1f}ms "
+            f"{r['floor_ms']:6.1f}ms {r['fast_vs_reference']:8.1f}x "
+            f"{r['fast_vs_floor']:9.2f}x {r['max_rel_diff']:12.1e}"
+        )
+    print(
+        f"targets: ref/fast >= {TARGETS['fast_vs_reference']:g}x, fast/floor <= "
+        f"{TARGETS['fast_vs_floor']:g}x, streaming <= {TARGETS['stream_ms_per_frame']:g} ms"
+    )
+    print(f"{'stream':8} {'push':>8} {'push+metric':>12} {'worst push':>11} {'heatmap':>8}")
+    for r in stream:
+        print(
+            f"{r['dtype']:8} {r['push_ms']:6.2f}ms {r['push_and_metric_ms']:10.2f}ms "
+            f"{r['worst_push_ms']:9.2f}ms {r['heatmap_ms']:6.2f}ms"
+        )
+    if cross:
+        print("crossover (T=600, 120x160, float32 input):  bins  matmul   rfft")
+        for r in cross:
+            print(
+                f"  band {r['band'][0]:g}-{r['band'][1]:g} Hz{'':22}{r['bins']:4d} "
+                f"{r['matmul_ms']:6.1f}ms {r['rfft_ms']:6.1f}ms"
+            )
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
