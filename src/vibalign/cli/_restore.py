@@ -1,9 +1,335 @@
-"""Commands of this group (filled in by the issue that owns it)."""
+"""``vibalign restore``, ``demo``, ``calibrate`` and ``benchmark paper``."""
 
 from __future__ import annotations
 
+import sys
+import time
+from pathlib import Path
+from typing import Annotated
+
 import typer
+
+from ._common import echo_json, fail, user_errors, warn
+
+__all__ = ["register"]
+
+
+class _Progress:
+    """Live display of a restoration (rich on a terminal, plain lines otherwise)."""
+
+    def __init__(self, title: str, *, quiet: bool = False):
+        from rich.console import Console
+
+        self.console = Console(stderr=True)
+        self.title = title
+        self.quiet = quiet
+        self.rows: list[tuple[str, ...]] = []
+        self.live = None
+        if not quiet and self.console.is_terminal:
+            from rich.live import Live
+
+            self.live = Live(self._table(), console=self.console, refresh_per_second=8)
+            self.live.start()
+
+    def _table(self):
+        from rich.table import Table
+
+        table = Table(title=self.title, expand=False)
+        for col in ("step", "state", "position", "energy", "move", "note", "truth"):
+            table.add_column(col, justify="right" if col not in ("state", "note") else "left")
+        for row in self.rows[-14:]:
+            table.add_row(*row)
+        return table
+
+    def __call__(self, acq, command) -> None:
+        truth = ""
+        if acq.truth:
+            t = acq.truth
+            truth = f"{t.get('offset_mm', 0):+.2f} mm / {t.get('rotation_deg', 0):+.2f}°"
+        move = f"{acq.command_sent:+.3f}" + (" (clipped)" if acq.clipped else "")
+        row = (
+            str(acq.index),
+            acq.state,
+            f"{acq.position:+.3f}",
+            f"{acq.energy:.4g}",
+            move if command is not None else "",
+            acq.extra.get("note", "") if command is not None else "final check",
+            truth,
+        )
+        self.rows.append(row)
+        if self.quiet:
+            return
+        if self.live is not None:
+            self.live.update(self._table())
+        else:
+            print(f"{self.title}: " + "  ".join(row), file=sys.stderr)
+
+    def close(self) -> None:
+        if self.live is not None:
+            self.live.stop()
+            self.live = None
+
+
+def _record_sink(path: Path):
+    try:
+        from ..session import H5SessionWriter
+    except ImportError:
+        raise fail("--record needs the session writer (vibalign.session.H5SessionWriter)") from None
+    return H5SessionWriter(path)
 
 
 def register(app: typer.Typer) -> None:
     """Add this group's commands to ``app``."""
+
+    @app.command("restore")
+    @user_errors
+    def restore_cmd(
+        world: Annotated[str, typer.Option("--world", help="sim, ur or ros.")] = "sim",
+        axis: Annotated[
+            str, typer.Option("--axis", help="translation (mm) or rotation (deg).")
+        ] = "translation",
+        config: Annotated[
+            Path | None, typer.Option("--config", help="TOML from vibalign calibrate.")
+        ] = None,
+        record: Annotated[
+            Path | None, typer.Option("--record", help="Write the session (HDF5).")
+        ] = None,
+        offset_mm: Annotated[
+            float, typer.Option("--offset-mm", help="Sim: initial offset (mm).")
+        ] = 0.0,
+        rotation_deg: Annotated[
+            float, typer.Option("--rotation-deg", help="Sim: initial rotation (deg).")
+        ] = 0.0,
+        seed: Annotated[int, typer.Option("--seed", help="Sim: tissue / noise seed.")] = 0,
+        preset: Annotated[str, typer.Option("--preset", help="Sim: default or small.")] = "default",
+        calibrate_first: Annotated[
+            bool,
+            typer.Option(
+                "--calibrate/--no-calibrate",
+                help="Sim without --config: calibrate at the needle plane before misaligning.",
+            ),
+        ] = True,
+        strategy: Annotated[str | None, typer.Option("--strategy", help="refine or paper.")] = None,
+        robot_host: Annotated[str | None, typer.Option("--robot-host", help="UR: address.")] = None,
+        capture: Annotated[str | None, typer.Option("--capture", help="UR: frame grabber.")] = None,
+        vibrator: Annotated[
+            str | None,
+            typer.Option("--vibrator", help="UR: tcp://host:port or a VESC serial port."),
+        ] = None,
+        json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    ) -> None:
+        """Restore the needle plane along one axis using only the vibration energy."""
+        from ..control import RestoreConfig, calibrate, restore
+        from ..control._worlds import open_world
+
+        cfg = RestoreConfig.from_toml(config) if config else RestoreConfig(axis=axis)
+        if config and cfg.axis.value != axis:
+            cfg = cfg.replace(axis=axis)
+        if strategy:
+            cfg = cfg.replace(strategy=strategy)
+        if world != "sim" and (offset_mm or rotation_deg):
+            raise fail("--offset-mm / --rotation-deg only apply to --world sim")
+        sinks = [_record_sink(record)] if record else []
+        w = open_world(
+            world,
+            seed=seed,
+            preset=preset,
+            robot_host=robot_host,
+            capture=capture,
+            vibrator=vibrator,
+        )
+        with w:
+            if w.sim is not None:
+                if config is None and calibrate_first:
+                    cfg = calibrate(w.robot, w.source, w.vibrator, axis=cfg.axis, config=cfg).config
+                w.sim.misalign(offset_mm=offset_mm, rotation_deg=rotation_deg)
+            before = w.truth() if w.truth else None
+            progress = _Progress(f"restore {cfg.axis.value}", quiet=json_out)
+            t0 = time.perf_counter()
+            try:
+                session = restore(
+                    w.robot,
+                    w.source,
+                    w.vibrator,
+                    cfg,
+                    sinks=sinks,
+                    progress=progress,
+                    meta={"world": world, "seed": seed},
+                    **w.restore_kwargs(),
+                )
+            finally:
+                progress.close()
+            after = w.truth() if w.truth else None
+        out = {
+            "status": session.status,
+            "message": session.message,
+            "axis": cfg.axis.value,
+            "positions": len(session),
+            "frames": session.frames_used,
+            "final_position": float(session.positions[-1]) if len(session) else 0.0,
+            "wall_s": round(time.perf_counter() - t0, 3),
+        }
+        if before is not None and after is not None:
+            out["truth_before"] = before
+            out["truth_after"] = after
+        if record:
+            out["record"] = str(record)
+        if json_out:
+            echo_json(out)
+        else:
+            print(f"{session.status}: {session.message}")
+            if before is not None:
+                key = "offset_mm" if cfg.axis.value == "translation" else "rotation_deg"
+                print(f"true misalignment: {before[key]:+.3f} -> {after[key]:+.3f} {cfg.axis.unit}")
+        if session.status != "converged":
+            raise typer.Exit(1)
+
+    @app.command("calibrate")
+    @user_errors
+    def calibrate_cmd(
+        output: Annotated[Path, typer.Option("--output", "-o", help="TOML file.")] = Path(
+            "vibalign.toml"
+        ),
+        world: Annotated[str, typer.Option("--world", help="sim, ur or ros.")] = "sim",
+        axis: Annotated[
+            str, typer.Option("--axis", help="translation (mm) or rotation (deg).")
+        ] = "translation",
+        seed: Annotated[int, typer.Option("--seed", help="Sim: tissue / noise seed.")] = 0,
+        preset: Annotated[str, typer.Option("--preset", help="Sim: default or small.")] = "default",
+        offsets: Annotated[
+            str | None, typer.Option("--offsets", help="Comma-separated sweep offsets (mm or deg).")
+        ] = None,
+        repeats: Annotated[int, typer.Option("--repeats", help="Windows at the start pose.")] = 4,
+        robot_host: Annotated[str | None, typer.Option("--robot-host", help="UR: address.")] = None,
+        capture: Annotated[str | None, typer.Option("--capture", help="UR: frame grabber.")] = None,
+        vibrator: Annotated[str | None, typer.Option("--vibrator", help="UR: vibrator.")] = None,
+        json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+    ) -> None:
+        """Sweep offsets around the current pose, fit the attenuation curve, write TOML."""
+        from .._errors import InputError
+        from ..control import RestoreConfig, calibrate
+        from ..control._worlds import open_world
+
+        offs = None
+        if offsets:
+            try:
+                offs = [float(v) for v in offsets.split(",") if v.strip()]
+            except ValueError:
+                raise InputError(
+                    f"--offsets: expected numbers like -2,-1,0,1,2; got {offsets!r}"
+                ) from None
+        w = open_world(
+            world, seed=seed, preset=preset, robot_host=robot_host, capture=capture,
+            vibrator=vibrator,
+        )  # fmt: skip
+        with w:
+            result = calibrate(
+                w.robot,
+                w.source,
+                w.vibrator,
+                axis=axis,
+                offsets=offs,
+                repeats=repeats,
+                config=RestoreConfig(axis=axis),
+                sleep=w.sleep,
+            )
+        fit = result.fit
+        result.config.to_toml(
+            output,
+            comment=(
+                f"vibalign calibrate --world {world} --axis {axis}: attenuation fit "
+                f"center {fit['center']:+.3f}, width {fit['width']:.3f}, "
+                f"floor {fit['floor']:.4g}, amplitude {fit['amplitude']:.4g}"
+            ),
+        )
+        summary = result.summary()
+        summary["output"] = str(output)
+        if json_out:
+            echo_json(summary)
+        else:
+            c = result.config
+            print(
+                f"wrote {output}: kp={c.kp:.4g} {c.axis.unit}/unit, e_max={c.e_max:.4g}, "
+                f"threshold={c.threshold:.3g} (fit width {fit['width']:.3g} {c.axis.unit})"
+            )
+
+    @app.command("demo")
+    @user_errors
+    def demo_cmd(
+        out_dir: Annotated[Path, typer.Option("--out-dir", help="Report folder.")] = Path(
+            "vibalign-demo"
+        ),
+        quick: Annotated[
+            bool, typer.Option("--quick", help="Small images, no video (tests).")
+        ] = False,
+        seed: Annotated[int, typer.Option("--seed", help="Simulator seed.")] = 0,
+        json_out: Annotated[
+            bool, typer.Option("--json", help="Print the summary as JSON.")
+        ] = False,
+    ) -> None:
+        """Misalign the simulated probe by 3 mm, restore; then 12.5°, restore; report."""
+        from ..control._report import run_demo
+
+        displays: list[_Progress] = []
+
+        def factory(name: str):
+            for d in displays:
+                d.close()
+            d = _Progress(f"demo: {name}", quiet=json_out)
+            displays.append(d)
+            return d
+
+        t0 = time.perf_counter()
+        try:
+            summary = run_demo(out_dir, quick=quick, seed=seed, progress_factory=factory)
+        finally:
+            for d in displays:
+                d.close()
+        summary["wall_s"] = round(time.perf_counter() - t0, 2)
+        if json_out:
+            from ..control._report import _finite
+
+            echo_json(_finite(summary))
+            return
+        for c in summary["cases"]:
+            u = c["unit"]
+            print(
+                f"{c['axis']:<11} initial error {c['initial_error']:+6.2f} {u}  ->  final "
+                f"{c['final_error']:+.3f} {u}   ({c['positions']} positions, needle CNR "
+                f"{c['cnr_before']:.1f} -> {c['cnr_after']:.1f}, {c['status']})"
+            )
+            for note in c["notes"]:
+                warn(note)
+        print(f"report: {Path(out_dir) / 'report.md'}  ({summary['wall_s']:.0f} s)")
+
+    bench = typer.Typer(help="Benchmarks in simulation.", no_args_is_help=True)
+    app.add_typer(bench, name="benchmark")
+
+    @bench.command("paper")
+    @user_errors
+    def bench_paper(
+        trials: Annotated[int, typer.Option("--trials", help="Trials per offset and sign.")] = 10,
+        workers: Annotated[int, typer.Option("--workers", help="Parallel processes.")] = 2,
+        strategy: Annotated[str, typer.Option("--strategy", help="refine or paper.")] = "refine",
+        preset: Annotated[str, typer.Option("--preset", help="Simulator preset.")] = "default",
+        out: Annotated[Path, typer.Option("--out", help="Result JSON.")] = Path(
+            "benchmarks/results/paper.json"
+        ),
+        json_out: Annotated[bool, typer.Option("--json", help="Print the summary JSON.")] = False,
+    ) -> None:
+        """The paper's protocol (1-3 mm, 2.5-12.5°, both signs) in simulation."""
+        from ..control._benchmark import format_table, run_paper_benchmark
+
+        result = run_paper_benchmark(
+            trials=trials,
+            workers=workers,
+            strategy=strategy,
+            preset=preset,
+            out=out,
+            log=None if json_out else (lambda m: print(m, file=sys.stderr)),
+        )
+        if json_out:
+            echo_json(result["summary"])
+        else:
+            print(format_table(result))
+            print(f"results: {out}")

@@ -179,7 +179,7 @@ class RestoreConfig:
     band: tuple[float, float] = (1.5, 2.5)
     noise_band: tuple[float, float] = (3.0, 6.0)
     signal_snr: float = 3.0
-    window_frames: int = 40
+    window_frames: int = 60
     settle_s: float = 0.1
     min_step: float | None = None
     max_step: float | None = None

@@ -1,0 +1,301 @@
+"""The paper's restoration protocol in simulation (``vibalign benchmark paper``).
+
+Translations 1.0 ... 3.0 mm and rotations 2.5 ... 12.5 deg, both signs, N trials each
+over different tissue seeds, insertion angles and tip depths; final error, positions
+visited, frames, time and needle visibility (CNR > 3) after restoration.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .._errors import InputError
+from .._types import Axis
+from ._config import RestoreConfig
+
+__all__ = [
+    "PAPER_FIGURES",
+    "ROTATIONS_DEG",
+    "TRANSLATIONS_MM",
+    "box_plot",
+    "format_table",
+    "run_paper_benchmark",
+    "run_trial",
+    "summarize",
+    "trial_specs",
+]
+
+TRANSLATIONS_MM = (1.0, 1.5, 2.0, 2.5, 3.0)
+ROTATIONS_DEG = (2.5, 5.0, 7.5, 10.0, 12.5)
+#: The paper's measured figures (porcine tissue, section IV / V).
+PAPER_FIGURES = {
+    "translation": {"mean": 0.41, "std": 0.27, "worst": 1.13, "unit": "mm"},
+    "rotation": {"mean": 0.51, "std": 0.19, "worst": 0.91, "unit": "deg"},
+}
+CNR_VISIBLE = 3.0
+
+
+def trial_specs(trials: int, *, seed: int = 0, preset: str = "default") -> list[dict[str, Any]]:
+    """Every trial of the protocol: axis, signed offset, seed and simulator overrides.
+
+    Insertion angle (35-65 deg) and tip depth (27-33 mm) are drawn per trial from
+    ``seed``; each trial has its own tissue seed.
+    """
+    if trials < 1:
+        raise InputError("trials: need at least 1 trial per offset")
+    rng = np.random.default_rng(seed)
+    specs = []
+    k = 0
+    for axis, offsets in ((Axis.TRANSLATION, TRANSLATIONS_MM), (Axis.ROTATION, ROTATIONS_DEG)):
+        for off in offsets:
+            for sign in (1.0, -1.0):
+                for _ in range(trials):
+                    specs.append(
+                        {
+                            "id": k,
+                            "axis": axis.value,
+                            "offset": sign * off,
+                            "seed": int(seed * 100_003 + k + 1),
+                            "preset": preset,
+                            "overrides": {
+                                "insertion_angle_deg": round(float(rng.uniform(35, 65)), 2),
+                                "tip_depth_mm": round(float(rng.uniform(27, 33)), 2),
+                            },
+                        }
+                    )
+                    k += 1
+    return specs
+
+
+def reference_configs(
+    *, preset: str = "default", strategy: str = "refine", seed: int = 99_991
+) -> dict[str, dict[str, Any]]:
+    """Calibrate each axis once on a reference world (its own tissue seed).
+
+    Like the paper, Kp and T come from attenuation curves measured beforehand, not on
+    the trial's needle; ``e_max`` is left to the running maximum (each trial is a new
+    insertion whose peak energy is unknown).
+    """
+    from ._calibrate import calibrate
+    from ._worlds import sim_world
+
+    out = {}
+    for axis in Axis:
+        w = sim_world(seed=seed, preset=preset)
+        cal = calibrate(w.robot, w.source, w.vibrator, axis=axis, config=RestoreConfig(axis=axis))
+        cfg = cal.config.replace(e_max=None, strategy=strategy)
+        out[axis.value] = {"config": cfg.to_dict(), "calibration": cal.summary()}
+    return out
+
+
+def run_trial(spec: dict[str, Any], config: dict[str, Any]) -> dict[str, Any]:
+    """One restoration of the protocol (top-level so that worker processes can run it)."""
+    from ._report import run_case
+
+    cfg = RestoreConfig.from_dict(config)
+    t0 = time.perf_counter()
+    res = run_case(
+        spec["axis"],
+        spec["offset"],
+        seed=spec["seed"],
+        preset=spec["preset"],
+        config=cfg,
+        calibrate_first=False,
+        keep_frames=False,
+        overrides=spec["overrides"],
+    )
+    res.pop("session")
+    res.pop("config")
+    res.pop("calibration")
+    return {
+        **{k: spec[k] for k in ("id", "axis", "offset", "seed", "overrides")},
+        "final_error": res["final_error"],
+        "abs_error": abs(res["final_error"]),
+        "positions": res["positions"],
+        "frames": res["frames"],
+        "status": res["status"],
+        "cnr_before": res["cnr_before"],
+        "cnr_after": res["cnr_after"],
+        "visible": bool(res["cnr_after"] > CNR_VISIBLE),
+        "sim_s": res["sim_s"],
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def _stats(rows: list[dict[str, Any]]) -> dict[str, float]:
+    err = np.array([r["abs_error"] for r in rows], float)
+    return {
+        "n": len(rows),
+        "mean": float(err.mean()),
+        "std": float(err.std(ddof=1)) if len(err) > 1 else 0.0,
+        "worst": float(err.max()),
+        "positions_mean": float(np.mean([r["positions"] for r in rows])),
+        "frames_mean": float(np.mean([r["frames"] for r in rows])),
+        "sim_s_mean": float(np.mean([r["sim_s"] for r in rows])),
+        "wall_s_mean": float(np.mean([r["wall_s"] for r in rows])),
+        "visible_fraction": float(np.mean([r["visible"] for r in rows])),
+        "converged_fraction": float(np.mean([r["status"] == "converged" for r in rows])),
+    }
+
+
+def summarize(results: list[dict[str, Any]], trials: int) -> dict[str, Any]:
+    """The ``--json`` object plus per-offset tables."""
+    out: dict[str, Any] = {"trials": int(trials)}
+    tables: dict[str, Any] = {}
+    for axis, unit in (("translation", "mm"), ("rotation", "deg")):
+        rows = [r for r in results if r["axis"] == axis]
+        if not rows:
+            continue
+        s = _stats(rows)
+        out[axis] = {
+            f"mean_{unit}": s["mean"],
+            f"std_{unit}": s["std"],
+            f"worst_{unit}": s["worst"],
+            "positions_mean": s["positions_mean"],
+            "frames_mean": s["frames_mean"],
+            "visible_fraction": s["visible_fraction"],
+            "converged_fraction": s["converged_fraction"],
+            "sim_s_mean": s["sim_s_mean"],
+            "wall_s_mean": s["wall_s_mean"],
+        }
+        per = {}
+        for mag in sorted({abs(r["offset"]) for r in rows}):
+            per[f"{mag:g}"] = _stats([r for r in rows if abs(r["offset"]) == mag])
+        tables[axis] = per
+    return {"summary": out, "per_offset": tables}
+
+
+def format_table(result: dict[str, Any]) -> str:
+    """A plain-text table per offset next to the paper's figures."""
+    lines = []
+    for axis, per in result["per_offset"].items():
+        unit = PAPER_FIGURES[axis]["unit"]
+        lines.append(f"{axis} (SIMULATION, strategy {result['strategy']})")
+        lines.append(
+            f"  {'offset':>7} {'mean':>7} {'std':>6} {'worst':>6} {'positions':>9} "
+            f"{'frames':>7} {'sim s':>6} {'wall s':>6} {'visible':>7}"
+        )
+        for mag, s in per.items():
+            lines.append(
+                f"  {mag:>5} {unit:<3}{s['mean']:>5.3f} {s['std']:>6.3f} {s['worst']:>6.3f} "
+                f"{s['positions_mean']:>9.1f} {s['frames_mean']:>7.0f} {s['sim_s_mean']:>6.1f} "
+                f"{s['wall_s_mean']:>6.1f} {100 * s['visible_fraction']:>6.0f}%"
+            )
+        a = result["summary"][axis]
+        p = PAPER_FIGURES[axis]
+        lines.append(
+            f"  all     {a[f'mean_{unit}']:.3f} ± {a[f'std_{unit}']:.3f} {unit}, worst "
+            f"{a[f'worst_{unit}']:.3f}; paper {p['mean']} ± {p['std']}, worst {p['worst']}; "
+            f"positions {a['positions_mean']:.1f}; visible {100 * a['visible_fraction']:.0f}%"
+        )
+    return "\n".join(lines)
+
+
+def box_plot(results: list[dict[str, Any]], path) -> Path:
+    """Final-error box plots per offset, like the paper's Fig. 4."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6), layout="constrained")
+    for ax, (axis, unit, paper) in zip(
+        axes,
+        (("translation", "mm", PAPER_FIGURES["translation"]),
+         ("rotation", "deg", PAPER_FIGURES["rotation"])),
+        strict=True,
+    ):  # fmt: skip
+        rows = [r for r in results if r["axis"] == axis]
+        mags = sorted({abs(r["offset"]) for r in rows})
+        data = [[r["abs_error"] for r in rows if abs(r["offset"]) == m] for m in mags]
+        if data:
+            ax.boxplot(data, tick_labels=[f"{m:g}" for m in mags])
+        ax.axhline(paper["mean"], color="C3", ls="--", lw=1, label=f"paper mean {paper['mean']}")
+        ax.axhline(paper["worst"], color="C3", ls=":", lw=1, label=f"paper worst {paper['worst']}")
+        ax.set_xlabel(f"initial offset ({unit}, both signs)")
+        ax.set_ylabel(f"final error ({unit})")
+        ax.set_title(f"{axis} (simulation)")
+        ax.legend(fontsize=7)
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _clean(obj):
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    return obj
+
+
+def run_paper_benchmark(
+    *,
+    trials: int = 10,
+    workers: int = 2,
+    strategy: str = "refine",
+    preset: str = "default",
+    seed: int = 0,
+    out: str | Path | None = "benchmarks/results/paper.json",
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Run the protocol; write ``out`` (JSON) and a box plot next to it.
+
+    Returns
+    -------
+    result : dict
+        ``summary`` (the ``--json`` object), ``per_offset``, ``trials``, ``configs``,
+        ``strategy``, ``paper``, ``wall_s``.
+    """
+    if workers < 1:
+        raise InputError("workers: need at least 1")
+    t0 = time.perf_counter()
+    configs = reference_configs(preset=preset, strategy=strategy)
+    specs = trial_specs(trials, seed=seed, preset=preset)
+    if log:
+        log(f"benchmark paper: {len(specs)} restorations on {workers} worker(s)")
+    results: list[dict[str, Any]] = []
+    cfgs = [configs[s["axis"]]["config"] for s in specs]
+    if workers == 1:
+        for s, c in zip(specs, cfgs, strict=True):
+            results.append(run_trial(s, c))
+            if log and len(results) % 10 == 0:
+                log(f"  {len(results)}/{len(specs)} done")
+    else:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            for r in pool.map(run_trial, specs, cfgs, chunksize=1):
+                results.append(r)
+                if log and len(results) % 10 == 0:
+                    log(f"  {len(results)}/{len(specs)} done")
+    result = {
+        **summarize(results, trials),
+        "strategy": strategy,
+        "preset": preset,
+        "paper": PAPER_FIGURES,
+        "configs": configs,
+        "trials": results,
+        "workers": workers,
+        "cpu_count": os.cpu_count(),
+        "wall_s": time.perf_counter() - t0,
+    }
+    if out is not None:
+        out = Path(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(_clean(result), indent=1), encoding="utf-8")
+        result["box_plot"] = str(box_plot(results, out.with_suffix(".png")))
+    return result

@@ -1,0 +1,135 @@
+"""Pictures of a restoration: traces against step and Fig.-5-style snapshots."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["plot_restoration", "plot_snapshots", "snapshot_indices"]
+
+
+def _unit(session) -> str:
+    return str(session.meta.get("unit", "mm" if session.meta.get("axis") != "rotation" else "deg"))
+
+
+def _truth_series(session) -> np.ndarray | None:
+    key = "rotation_deg" if session.meta.get("axis") == "rotation" else "offset_mm"
+    vals = [a.truth.get(key) if a.truth else None for a in session.acquisitions]
+    if not vals or any(v is None for v in vals):
+        return None
+    return np.asarray(vals, dtype=float)
+
+
+def plot_restoration(session, *, path=None, title: str | None = None):
+    """Position and energy against step (the paper's restoration trace).
+
+    Parameters
+    ----------
+    session : Session
+    path : str or Path, optional
+        Save the figure there (PNG) and close it.
+    title : str, optional
+
+    Returns
+    -------
+    fig : matplotlib.figure.Figure or pathlib.Path
+        The figure, or the path when ``path`` was given.
+    """
+    import matplotlib
+
+    if path is not None:
+        matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    unit = _unit(session)
+    steps = np.arange(len(session))
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(6.4, 5.2), sharex=True, layout="constrained")
+    ax1.plot(steps, session.positions, "o-", label="probe position (from start)")
+    truth = _truth_series(session)
+    if truth is not None:
+        ax1.plot(steps, truth, "s--", color="C3", label="true misalignment (sim)")
+        ax1.axhline(0.0, color="0.6", lw=0.8)
+    ax1.set_ylabel(f"position ({unit})")
+    ax1.legend(loc="best", fontsize=8)
+    ax2.plot(steps, session.energies, "o-", color="C2", label="$E_{avg}$")
+    floors = [a.extra.get("noise_floor", np.nan) for a in session.acquisitions]
+    if np.isfinite(floors).any():
+        ax2.plot(steps, floors, ":", color="0.4", label="off-band noise floor")
+    e_max = session.config.get("e_max")
+    frac = session.config.get("low_energy_fraction", 0.2)
+    if e_max:
+        ax2.axhline(frac * e_max, color="C1", ls="--", lw=0.8, label="low-energy filter")
+    ax2.set_yscale("log" if np.all(session.energies > 0) else "linear")
+    ax2.set_xlabel("step (acquisition)")
+    ax2.set_ylabel("energy")
+    ax2.legend(loc="best", fontsize=8)
+    for i, st in enumerate(session.states):
+        ax2.annotate(st[:5], (i, session.energies[i]), fontsize=6, alpha=0.6)
+    ax1.set_title(title or f"{session.meta.get('axis', '')} restoration: {session.status}")
+    if path is None:
+        return fig
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def snapshot_indices(n: int) -> list[int]:
+    """Start, middle and end acquisition indices (distinct, in order)."""
+    if n <= 0:
+        return []
+    return sorted({0, (n - 1) // 2, n - 1})
+
+
+def plot_snapshots(session, *, path=None, indices=None):
+    """B-mode frame and vibration heatmap at the start, middle and end (like Fig. 5).
+
+    Parameters
+    ----------
+    session : Session
+        Acquisitions must hold frames and heatmaps.
+    path : str or Path, optional
+        Save the figure (PNG) and close it.
+    indices : sequence of int, optional
+        Acquisitions to show (default :func:`snapshot_indices`).
+    """
+    import matplotlib
+
+    if path is not None:
+        matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    acqs = session.acquisitions
+    idx = list(indices) if indices is not None else snapshot_indices(len(acqs))
+    idx = [i for i in idx if acqs[i].frames is not None and acqs[i].heatmap is not None]
+    if not idx:
+        return None
+    unit = _unit(session)
+    key = "rotation_deg" if session.meta.get("axis") == "rotation" else "offset_mm"
+    vmax = max(float(np.quantile(acqs[i].heatmap, 0.999)) for i in idx) or 1.0
+    fig, axes = plt.subplots(
+        2, len(idx), figsize=(3.0 * len(idx), 5.6), squeeze=False, layout="constrained"
+    )
+    for col, i in enumerate(idx):
+        a = acqs[i]
+        frame = np.asarray(a.frames.frames[0], dtype=float)
+        axes[0, col].imshow(frame, cmap="gray", aspect="auto")
+        label = f"step {i}: {a.position:+.2f} {unit}"
+        if a.truth and key in a.truth:
+            label += f"\n(true {a.truth[key]:+.2f} {unit})"
+        axes[0, col].set_title(label, fontsize=8)
+        im = axes[1, col].imshow(a.heatmap, cmap="inferno", vmin=0, vmax=vmax, aspect="auto")
+        axes[1, col].set_title(f"E_avg = {a.energy:.3g}", fontsize=8)
+        for ax in axes[:, col]:
+            ax.set_xticks([])
+            ax.set_yticks([])
+    axes[0, 0].set_ylabel("B-mode")
+    axes[1, 0].set_ylabel("vibration energy (1.5-2.5 Hz)")
+    fig.colorbar(im, ax=axes[1, :].tolist(), shrink=0.8)
+    if path is None:
+        return fig
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

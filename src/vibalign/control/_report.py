@@ -1,0 +1,249 @@
+"""``vibalign demo``: restore a 3 mm and a 12.5 deg misalignment in the simulator and
+write a report folder (traces, snapshots, video, sessions, summary)."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .._errors import VibalignError
+from .._types import Axis
+from ._calibrate import calibrate
+from ._config import RestoreConfig
+from ._loop import restore
+from ._plot import plot_restoration, plot_snapshots
+from ._worlds import sim_world
+
+__all__ = ["DEMO_CASES", "restoration_video", "run_case", "run_demo"]
+
+#: (axis, initial misalignment) of the demo, as in the paper's Fig. 5.
+DEMO_CASES: tuple[tuple[Axis, float], ...] = ((Axis.TRANSLATION, 3.0), (Axis.ROTATION, 12.5))
+
+
+def _err(truth: dict[str, float], axis: Axis) -> float:
+    return float(truth["offset_mm"] if axis is Axis.TRANSLATION else truth["rotation_deg"])
+
+
+def run_case(
+    axis: Axis | str,
+    offset: float,
+    *,
+    seed: int = 0,
+    preset: str = "default",
+    config: RestoreConfig | None = None,
+    calibrate_first: bool = True,
+    sinks=(),
+    progress: Callable | None = None,
+    keep_frames: bool = True,
+    overrides: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """One simulated restoration: (calibrate at the needle plane,) misalign, restore.
+
+    Returns
+    -------
+    result : dict
+        ``session``, ``config``, ``initial_error``, ``final_error`` (signed, axis
+        units), ``cnr_before``, ``cnr_after``, ``positions``, ``frames``, ``wall_s``,
+        ``sim_s``, ``status``.
+    """
+    axis = Axis(axis)
+    t0 = time.perf_counter()
+    world = sim_world(seed=seed, preset=preset, **(overrides or {}))
+    sim = world.sim
+    cfg = config if config is not None else RestoreConfig(axis=axis)
+    if cfg.axis is not axis:
+        cfg = cfg.replace(axis=axis)
+    cal = None
+    if calibrate_first:
+        cal = calibrate(world.robot, world.source, world.vibrator, axis=axis, config=cfg)
+        cfg = cal.config
+    if axis is Axis.TRANSLATION:
+        sim.misalign(offset_mm=offset)
+    else:
+        sim.misalign(rotation_deg=offset)
+    sim_t0 = float(sim.clock)
+    initial = _err(sim.truth(), axis)
+    cnr_before = float(sim.needle_cnr())
+    session = restore(
+        world.robot,
+        world.source,
+        world.vibrator,
+        cfg,
+        sinks=sinks,
+        progress=progress,
+        keep_frames=keep_frames,
+        meta={"world": "sim", "seed": seed, "preset": preset, "initial_offset": offset},
+        **world.restore_kwargs(),
+    )
+    final = _err(sim.truth(), axis)
+    return {
+        "axis": axis.value,
+        "unit": axis.unit,
+        "session": session,
+        "config": cfg,
+        "calibration": cal.summary() if cal is not None else None,
+        "initial_error": initial,
+        "final_error": final,
+        "cnr_before": cnr_before,
+        "cnr_after": float(sim.needle_cnr()),
+        "positions": len(session),
+        "frames": session.frames_used,
+        "status": session.status,
+        "message": session.message,
+        "sim_s": float(sim.clock) - sim_t0,
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def restoration_video(session, path, *, frames_per_step: int = 8, fs: float = 8.0) -> Path:
+    """A side-by-side MP4 (B-mode | heatmap) of a restoration, a few frames per step."""
+    from ..viz import write_side_by_side_video
+
+    frames, heats, metrics = [], [], []
+    for a in session.acquisitions:
+        if a.frames is None or a.heatmap is None:
+            continue
+        win = np.asarray(a.frames.frames)
+        pick = np.linspace(0, len(win) - 1, min(frames_per_step, len(win))).astype(int)
+        for k in pick:
+            frames.append(np.asarray(win[k], dtype=np.float64))
+            heats.append(a.heatmap)
+            metrics.append(a.energy)
+    if not frames:
+        raise VibalignError("restoration_video: the session holds no frames")
+    stack = np.stack(frames)
+    lo, hi = float(stack.min()), float(stack.max())
+    stack = ((stack - lo) / (hi - lo or 1.0) * 255).astype(np.uint8)
+    return write_side_by_side_video(path, stack, np.stack(heats), fs=fs, metrics=metrics)
+
+
+def _h5_sink(path: Path):
+    try:
+        from ..session import H5SessionWriter
+    except ImportError:
+        return None
+    return H5SessionWriter(path, overwrite=True, fsync=False)
+
+
+def run_demo(
+    out_dir: str | Path = "vibalign-demo",
+    *,
+    quick: bool = False,
+    seed: int = 0,
+    video: bool = True,
+    record: bool = True,
+    progress_factory: Callable[[str], Callable | None] | None = None,
+) -> dict[str, Any]:
+    """Restore the paper's two showcase misalignments in simulation; write a report.
+
+    Parameters
+    ----------
+    out_dir : str or Path
+        Report folder (created).
+    quick : bool
+        Small images (the simulator's "small" preset), no video: for tests.
+    seed : int
+        Simulator seed.
+    video, record : bool
+        Write the MP4s and the HDF5 sessions (when those parts are installed).
+    progress_factory : callable, optional
+        ``progress_factory(case_name)`` returns a ``progress`` callback for
+        :func:`restore` (the CLI's live display).
+
+    Returns
+    -------
+    summary : dict
+        Also written to ``out_dir/summary.json``; the report is ``out_dir/report.md``.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    preset = "small" if quick else "default"
+    cases = []
+    for axis, offset in DEMO_CASES:
+        name = axis.value
+        sinks, notes = [], []
+        if record:
+            try:
+                sink = _h5_sink(out / f"{name}.h5")
+            except (VibalignError, OSError) as exc:
+                sink, _ = None, notes.append(f"session file not written: {exc}")
+            if sink is not None:
+                sinks.append(sink)
+        progress = progress_factory(name) if progress_factory else None
+        res = run_case(axis, offset, seed=seed, preset=preset, sinks=sinks, progress=progress)
+        session = res.pop("session")
+        files = {
+            "trace": plot_restoration(session, path=out / f"{name}_trace.png").name,
+        }
+        snap = plot_snapshots(session, path=out / f"{name}_snapshots.png")
+        if snap is not None:
+            files["snapshots"] = snap.name
+        if sinks:
+            files["session"] = f"{name}.h5"
+        if video and not quick:
+            try:
+                files["video"] = restoration_video(session, out / f"{name}.mp4").name
+            except (ImportError, VibalignError, OSError, ValueError) as exc:
+                notes.append(f"video not written: {str(exc).splitlines()[0]}")
+        res["config"] = res["config"].to_dict()
+        res["files"] = files
+        res["notes"] = notes
+        res["trace"] = {
+            "positions": [float(v) for v in session.positions],
+            "energies": [float(v) for v in session.energies],
+            "states": session.states,
+        }
+        cases.append(res)
+    summary = {"preset": preset, "seed": seed, "cases": cases}
+    (out / "summary.json").write_text(json.dumps(_finite(summary), indent=2), encoding="utf-8")
+    (out / "report.md").write_text(_markdown(summary), encoding="utf-8")
+    return summary
+
+
+def _finite(obj):
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def _markdown(summary: dict[str, Any]) -> str:
+    lines = [
+        "# vibalign demo report (SIMULATION)",
+        "",
+        f"Simulator preset `{summary['preset']}`, seed {summary['seed']}. Each case: "
+        "calibrate at the needle plane, misalign, restore using only the vibration energy.",
+        "",
+        "| case | initial error | final error | positions | frames | needle CNR before -> after"
+        " | status |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for c in summary["cases"]:
+        u = c["unit"]
+        lines.append(
+            f"| {c['axis']} | {c['initial_error']:+.2f} {u} | {c['final_error']:+.3f} {u} | "
+            f"{c['positions']} | {c['frames']} | {c['cnr_before']:.1f} -> {c['cnr_after']:.1f} "
+            f"| {c['status']} |"
+        )
+    lines.append("")
+    for c in summary["cases"]:
+        lines.append(f"## {c['axis']}")
+        lines.append("")
+        for kind, fname in c["files"].items():
+            if fname.endswith(".png"):
+                lines.append(f"![{kind}]({fname})")
+            else:
+                lines.append(f"- {kind}: `{fname}`")
+        for note in c["notes"]:
+            lines.append(f"- note: {note}")
+        lines.append("")
+    return "\n".join(lines)
