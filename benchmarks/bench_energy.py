@@ -105,18 +105,19 @@ def bench_stream(dtype, repeats: int, pushes: int = 240) -> dict:
 
 
 def bench_crossover(repeats: int) -> list[dict]:
-    """Matrix product vs rfft (both float64, chunked the same way) as K grows."""
-    h, w, t = 120, 160, 600
-    x = _frames(np.float32, t=t, h=h, w=w, seed=2).reshape(t, h * w)
+    """Matrix product vs rfft (both float64, from float32 input) as the band widens."""
+    h, w = 120, 160
     rows = []
-    for hi in (2.5, 3.5, 5.0, 7.5, 10.0, 14.0):
-        bins = band_bins(t, FS, (1.5, hi))
-        mat = _core.dft_matrix(bins, t)
-        mm = _median_ms(lambda mat=mat: _core._project(x, mat), repeats)
-        rf = _median_ms(lambda: np.fft.rfft(x.astype(np.float64), axis=0), repeats)
-        rows.append(
-            {"T": t, "band": [1.5, hi], "bins": int(bins.size), "matmul_ms": mm, "rfft_ms": rf}
-        )
+    for t in (60, 600):
+        x = _frames(np.float32, t=t, h=h, w=w, seed=2).reshape(t, h * w)
+        rf = _median_ms(lambda x=x: np.fft.rfft(x.astype(np.float64), axis=0), repeats)
+        for hi in (2.5, 5.0, 10.0, 14.0):
+            bins = band_bins(t, FS, (1.5, hi))
+            mat = _core.dft_matrix(bins, t)
+            mm = _median_ms(lambda x=x, mat=mat: _core._project(x, mat), repeats)
+            rows.append(
+                {"T": t, "band": [1.5, hi], "bins": int(bins.size), "matmul_ms": mm, "rfft_ms": rf}
+            )
     return rows
 
 
@@ -178,11 +179,11 @@ def main() -> None:
             f"{r['worst_push_ms']:9.2f}ms {r['heatmap_ms']:6.2f}ms"
         )
     if cross:
-        print("crossover (T=600, 120x160, float32 input):  bins  matmul   rfft")
+        print("crossover (120x160, float32 input):   T  bins   matmul     rfft")
         for r in cross:
             print(
-                f"  band {r['band'][0]:g}-{r['band'][1]:g} Hz{'':22}{r['bins']:4d} "
-                f"{r['matmul_ms']:6.1f}ms {r['rfft_ms']:6.1f}ms"
+                f"  band {r['band'][0]:g}-{r['band'][1]:g} Hz{'':18}{r['T']:4d} {r['bins']:4d} "
+                f"{r['matmul_ms']:7.1f}ms {r['rfft_ms']:7.1f}ms"
             )
     print(f"wrote {out}")
 
