@@ -391,18 +391,21 @@ class RemoteVibrator(Vibrator):
             )
             self._hb.start()
 
-    def close(self) -> None:
+    def close(self, *, stop: bool = True) -> None:
+        """Stop the motor (unless ``stop=False``) and drop the link."""
         self._hb_halt.set()
         if self._hb is not None and self._hb is not threading.current_thread():
             self._hb.join(timeout=2.0)
         self._hb = None
-        if self._sock is not None and self._lost is None:
+        if stop and self._sock is not None and self._lost is None:
             try:
                 self._request("stop")
             except DeviceError:
                 pass
         if self._sock is not None:
             try:
+                if self._rfile is not None:
+                    self._rfile.close()
                 self._sock.close()
             finally:
                 self._sock, self._rfile = None, None

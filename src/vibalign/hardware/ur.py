@@ -34,6 +34,7 @@ from scipy.spatial.transform import Rotation
 
 from .._errors import ConfigError, DeviceError, RobotFaultError
 from .._types import Pose, ProbeMove
+from ._limits import bound_move, move_between, pose_error
 from .base import ProbeRobot
 
 __all__ = ["SAFETY_MODES", "URProbeRobot", "connect_ur", "pose_to_ur", "ur_to_pose"]
@@ -79,10 +80,6 @@ def _compose(a: Pose, b: Pose) -> Pose:
 
 def _inverse(a: Pose) -> Pose:
     return Pose(-(a.rotation.T @ a.position_mm), a.rotation.T)
-
-
-def _angle_deg(r: np.ndarray) -> float:
-    return float(np.linalg.norm(Rotation.from_matrix(r).as_rotvec(degrees=True)))
 
 
 def _vec3(name: str, value) -> np.ndarray:
@@ -332,64 +329,28 @@ class URProbeRobot(ProbeRobot):
         self.stop()
         raise RobotFaultError(f"UR {self.host}: {message}; motion stopped")
 
-    def _travel(self, pose: Pose) -> tuple[float, float]:
-        ref = self.reference if self.reference is not None else pose
-        d = ref.rotation.T @ (pose.position_mm - ref.position_mm)
-        return float(np.linalg.norm(d)), _angle_deg(ref.rotation.T @ pose.rotation)
-
     def _bound(self, move: ProbeMove, start: Pose) -> ProbeMove:
-        t = np.asarray(move.translation_mm)
-        r = np.asarray(move.rotation_deg)
-        scale = 1.0
-        nt, nr = float(np.linalg.norm(t)), float(np.linalg.norm(r))
-        if nt > self.limits.max_step_mm:
-            scale = min(scale, self.limits.max_step_mm / nt)
-        if nr > self.limits.max_step_deg:
-            scale = min(scale, self.limits.max_step_deg / nr)
-
-        t0, r0 = self._travel(start)
-        lim_t = max(self.limits.max_travel_mm, t0)
-        lim_r = max(self.limits.max_travel_deg, r0)
-
-        def fits(s: float) -> bool:
-            p = start.moved(ProbeMove(tuple(t * s), tuple(r * s)), pivot_mm=self.pivot_mm)
-            tt, rr = self._travel(p)
-            return tt <= lim_t + 1e-9 and rr <= lim_r + 1e-9
-
-        reason = "step limit" if scale < 1.0 else ""
-        if not fits(scale):
-            lo, hi = 0.0, scale
-            for _ in range(40):
-                mid = 0.5 * (lo + hi)
-                lo, hi = (mid, hi) if fits(mid) else (lo, mid)
-            scale = lo
-            reason = "travel limit"
-        if scale >= 1.0:
-            return move
-        bounded = ProbeMove(tuple(t * scale), tuple(r * scale))
-        if nt * scale < 1e-6 and nr * scale < 1e-6:
-            bounded = ProbeMove()  # nothing left to do: never send a null moveL
-        event = {
-            "reason": reason,
-            "requested": {
-                "translation_mm": list(move.translation_mm),
-                "rotation_deg": list(move.rotation_deg),
-            },
-            "sent": {
-                "translation_mm": list(bounded.translation_mm),
-                "rotation_deg": list(bounded.rotation_deg),
-            },
-        }
-        self.clip_events.append(event)
-        self.echo(f"UR {self.host}: move clipped by the {reason} to {scale:.3f} of the request")
+        ref = self.reference if self.reference is not None else start
+        bounded, reason = bound_move(move, start, ref, self.limits, pivot_mm=self.pivot_mm)
+        if reason:
+            self.clip_events.append(
+                {
+                    "reason": reason,
+                    "requested": {
+                        "translation_mm": list(move.translation_mm),
+                        "rotation_deg": list(move.rotation_deg),
+                    },
+                    "sent": {
+                        "translation_mm": list(bounded.translation_mm),
+                        "rotation_deg": list(bounded.rotation_deg),
+                    },
+                }
+            )
+            self.echo(f"UR {self.host}: move clipped by the {reason}: sent {bounded}")
         return bounded
 
     def _pose_error(self, target: Pose) -> tuple[float, float]:
-        actual = self.pose()
-        return (
-            float(np.linalg.norm(actual.position_mm - target.position_mm)),
-            _angle_deg(target.rotation.T @ actual.rotation),
-        )
+        return pose_error(self.pose(), target)
 
     def _wait(self, target: Pose) -> None:
         t_start = self._clock()
@@ -413,11 +374,7 @@ class URProbeRobot(ProbeRobot):
             self._sleep(self.poll_s)
 
     def _made(self, start: Pose, end: Pose) -> ProbeMove:
-        d_rot = start.rotation.T @ end.rotation
-        t_rel = start.rotation.T @ (end.position_mm - start.position_mm)
-        translation = t_rel - self.pivot_mm + d_rot @ self.pivot_mm
-        rotvec = Rotation.from_matrix(d_rot).as_rotvec(degrees=True)
-        return ProbeMove(tuple(translation), tuple(rotvec))
+        return move_between(start, end, pivot_mm=self.pivot_mm)
 
 
 def connect_ur(

@@ -1,0 +1,284 @@
+"""The ``vibalign`` ROS 2 node: live energy heatmap, metric, and restoration service.
+
+Topics (names are parameters)::
+
+    sub  image_topic      sensor_msgs/Image        (/us/image; mono8, mono16, bgr8, rgb8)
+    pub  heatmap_topic    sensor_msgs/Image        (/vibalign/heatmap; 32FC1 energy per pixel)
+    pub  energy_topic     std_msgs/Float64         (/vibalign/energy; E_avg over the ROI)
+    pub  target_topic     geometry_msgs/PoseStamped (/vibalign/probe_target; restoration)
+    sub  reached_topic    geometry_msgs/PoseStamped (/vibalign/probe_pose; robot bridge)
+    srv  restore_service  std_srvs/Trigger          (/vibalign/restore)
+
+Heatmap and energy are published for every frame once ``window`` frames are in.  The
+restoration service runs :func:`vibalign.control.restore` with a :class:`RosProbeRobot`,
+a :class:`RosFrameSource` on the same image topic, and the vibrator named by the
+``vibrator`` parameter (``external``, or ``tcp://HOST:PORT`` for ``vibalign vibrator
+serve``); it answers ``success`` = converged and ``message`` = ``"status: message"``.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from typing import Any
+
+from ..._errors import ConfigError, DeviceError
+
+__all__ = ["PARAMETERS", "connect_ros", "create_node", "main", "require_rclpy"]
+
+#: Parameters and their defaults (ROS parameter types follow the Python types).
+PARAMETERS: dict[str, Any] = {
+    "image_topic": "/us/image",
+    "heatmap_topic": "/vibalign/heatmap",
+    "energy_topic": "/vibalign/energy",
+    "target_topic": "/vibalign/probe_target",
+    "reached_topic": "/vibalign/probe_pose",
+    "restore_service": "/vibalign/restore",
+    "frame_id": "base_link",
+    "fs": 20.0,
+    "band": [1.5, 2.5],
+    "window": 40,
+    "roi": [0, 0, 0, 0],
+    "heatmap_encoding": "32FC1",
+    "axis": "translation",
+    "config_file": "",
+    "max_step_mm": 2.0,
+    "max_step_deg": 5.0,
+    "max_travel_mm": 10.0,
+    "max_travel_deg": 20.0,
+    "pivot_mm": [0.0, 0.0, 0.0],
+    "move_timeout_s": 10.0,
+    "pose_tolerance_mm": 0.5,
+    "pose_tolerance_deg": 0.5,
+    "frame_timeout_s": 5.0,
+    "settle_s": 0.1,
+    "vibrator": "external",
+}
+
+
+def require_rclpy():
+    """Import rclpy or raise a one-line install hint."""
+    try:
+        import rclpy
+    except ImportError as exc:
+        raise DeviceError(
+            'the ROS 2 node needs rclpy: pip install "vibalign[ros]" in a separate '
+            "environment (see docs/hardware.md), or source a ROS 2 installation"
+        ) from exc
+    return rclpy
+
+
+def _vibrator_from(spec: str):
+    from ._devices import ExternalVibrator
+
+    if spec in ("", "external"):
+        return ExternalVibrator()
+    if spec.startswith("tcp://"):
+        from ..remote import RemoteVibrator
+
+        host, _, port = spec[len("tcp://") :].rpartition(":")
+        try:
+            return RemoteVibrator(host or "127.0.0.1", int(port))
+        except ValueError:
+            pass
+    raise ConfigError(f"vibrator must be 'external' or 'tcp://HOST:PORT', got {spec!r}")
+
+
+def create_node(
+    name: str = "vibalign", *, parameter_overrides: dict[str, Any] | None = None, vibrator=None
+):
+    """Create the vibalign node (rclpy must be initialised); spin it with a
+    ``MultiThreadedExecutor`` so that the restoration service can wait on the topics."""
+    require_rclpy()
+    from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import Float64
+    from std_srvs.srv import Trigger
+
+    from ...control import RestoreConfig, SafetyLimits, restore
+    from ...energy import StreamingEnergy
+    from ._convert import array_to_image
+    from ._devices import RosFrameSource, RosProbeRobot
+
+    class VibalignNode(Node):
+        def __init__(self) -> None:
+            overrides = [Parameter(k, value=v) for k, v in (parameter_overrides or {}).items()]
+            super().__init__(name, parameter_overrides=overrides)
+            for key, default in PARAMETERS.items():
+                self.declare_parameter(key, default)
+            p = self.params = {k: self.get_parameter(k).value for k in PARAMETERS}
+            self.band = (float(p["band"][0]), float(p["band"][1]))
+            self.window = int(p["window"])
+            roi = [int(v) for v in p["roi"]]
+            self.roi = tuple(roi) if len(roi) == 4 and roi[2] > 0 and roi[3] > 0 else None
+            self.fs = float(p["fs"])
+            self.limits = SafetyLimits(
+                max_step_mm=p["max_step_mm"],
+                max_step_deg=p["max_step_deg"],
+                max_travel_mm=p["max_travel_mm"],
+                max_travel_deg=p["max_travel_deg"],
+            )
+            # fail at start-up, not at the first frame, on a band the window cannot resolve
+            StreamingEnergy((1, 1), fs=self.fs, window=self.window, band=self.band)
+            self.config = self._config()
+            self.sensor_group = ReentrantCallbackGroup()
+            self.energy: StreamingEnergy | None = None
+            self._energy_lock = threading.Lock()
+            self.frames_in = 0
+            self.source = RosFrameSource(fs=self.fs, timeout_s=float(p["frame_timeout_s"]))
+            self.robot = RosProbeRobot(
+                self,
+                target_topic=p["target_topic"],
+                reached_topic=p["reached_topic"],
+                frame_id=p["frame_id"],
+                pivot_mm=[float(v) for v in p["pivot_mm"]],
+                limits=self.limits,
+                move_timeout_s=float(p["move_timeout_s"]),
+                pose_tolerance_mm=float(p["pose_tolerance_mm"]),
+                pose_tolerance_deg=float(p["pose_tolerance_deg"]),
+                callback_group=self.sensor_group,
+            )
+            self.vibrator = vibrator if vibrator is not None else _vibrator_from(p["vibrator"])
+            self.heat_pub = self.create_publisher(Image, p["heatmap_topic"], 10)
+            self.energy_pub = self.create_publisher(Float64, p["energy_topic"], 10)
+            self.create_subscription(
+                Image, p["image_topic"], self._on_image, 50, callback_group=self.sensor_group
+            )
+            self.create_service(
+                Trigger,
+                p["restore_service"],
+                self._on_restore,
+                callback_group=MutuallyExclusiveCallbackGroup(),
+            )
+            self.last_session = None
+            self.get_logger().info(
+                f"vibalign: {p['image_topic']} -> {p['energy_topic']}, {p['heatmap_topic']}; "
+                f"band {self.band} Hz, window {self.window} frames at {self.fs:g} Hz; "
+                f"restore on {p['restore_service']}"
+            )
+
+        def _config(self) -> RestoreConfig:
+            p = self.params
+            base = RestoreConfig.from_toml(p["config_file"]) if p["config_file"] else None
+            changes = {
+                "axis": p["axis"],
+                "band": self.band,
+                "window_frames": self.window,
+                "roi": self.roi,
+                "limits": self.limits,
+                "settle_s": float(p["settle_s"]),
+            }
+            if base is None:
+                return RestoreConfig(**changes)
+            return base.replace(**changes)
+
+        # -- live energy ---------------------------------------------------------------
+        def _on_image(self, msg) -> None:
+            try:
+                frame = self.source.feed_msg(msg)
+            except Exception as exc:
+                self.get_logger().error(f"image dropped: {exc}", throttle_duration_sec=5.0)
+                return
+            with self._energy_lock:
+                self.frames_in += 1
+                try:
+                    if self.energy is None or self.energy.shape != frame.shape:
+                        self.energy = StreamingEnergy(
+                            frame.shape, fs=self.fs, window=self.window, band=self.band
+                        )
+                    self.energy.push(frame)
+                    if not self.energy.ready:
+                        return
+                    heat = self.energy.heatmap
+                except Exception as exc:
+                    self.get_logger().error(f"energy: {exc}", throttle_duration_sec=5.0)
+                    return
+            e = _metric(heat, self.roi)
+            self.heat_pub.publish(
+                array_to_image(
+                    heat,
+                    Image(),
+                    encoding=self.params["heatmap_encoding"],
+                    stamp=msg.header.stamp,
+                    frame_id=msg.header.frame_id,
+                )
+            )
+            self.energy_pub.publish(Float64(data=e))
+
+        # -- restoration ---------------------------------------------------------------
+        def _on_restore(self, request, response):
+            try:
+                if not self.robot.is_connected:
+                    self.robot.connect()
+                self.robot.reference = self.robot.pose()
+                if not self.vibrator.is_connected:
+                    self.vibrator.connect()
+                session = restore(
+                    self.robot, self.source, self.vibrator, self.config, meta={"via": "ros"}
+                )
+            except Exception as exc:
+                self.robot.stop()
+                response.success = False
+                response.message = f"error: {type(exc).__name__}: {exc}"
+                self.get_logger().error(response.message)
+                return response
+            self.last_session = session
+            response.success = session.status == "converged"
+            response.message = f"{session.status}: {session.message}"
+            self.get_logger().info(f"restore: {response.message}")
+            return response
+
+    return VibalignNode()
+
+
+def _metric(heat, roi) -> float:
+    from ...energy import energy_metric
+
+    e = energy_metric(heat, roi=roi)
+    return float(e) if math.isfinite(e) else 0.0
+
+
+def main(args: list[str] | None = None) -> None:
+    """Run the node until Ctrl-C (``vibalign ros [--ros-args ...]``)."""
+    rclpy = require_rclpy()
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = create_node()
+        executor = MultiThreadedExecutor(num_threads=4)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.robot.stop()
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+
+
+def connect_ros(*, parameter_overrides: dict[str, Any] | None = None, vibrator=None, args=None):
+    """Start the node in a background executor and return ``(robot, source, vibrator, node)``.
+
+    For :func:`vibalign.control.restore` outside the service (``vibalign restore --world
+    ros``).  rclpy is initialised if it is not yet; the robot is connected (it waits for
+    the first reached pose).
+    """
+    rclpy = require_rclpy()
+    from rclpy.executors import MultiThreadedExecutor
+
+    if not rclpy.ok():
+        rclpy.init(args=args)
+    node = create_node(parameter_overrides=parameter_overrides, vibrator=vibrator)
+    executor = MultiThreadedExecutor(num_threads=4)
+    executor.add_node(node)
+    threading.Thread(target=executor.spin, name="vibalign-ros", daemon=True).start()
+    node.robot.connect()
+    if not node.vibrator.is_connected:
+        node.vibrator.connect()
+    return node.robot, node.source, node.vibrator, node
