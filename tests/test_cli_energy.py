@@ -156,7 +156,7 @@ def test_live_dispatch(monkeypatch):
     monkeypatch.setattr(vibalign.io, "_live", fake, raising=False)
     r = _run("--live", "2", "--window", "30", "--fps", "25", "--json")
     assert r.exit_code == 0, r.stderr
-    assert calls["device"] == "2" and calls["window"] == 30 and calls["hop"] == 30
+    assert calls["device"] == 2 and calls["window"] == 30 and calls["hop"] is None
     assert calls["fps"] == 25.0 and calls["json_output"] is True and calls["band"] == (1.5, 2.5)
 
 

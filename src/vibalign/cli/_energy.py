@@ -60,11 +60,11 @@ def _run_live(device, *, window, hop, band, roi, video, fps, json_output) -> Non
                 "--live needs vibalign.io._live, which this install lacks; update vibalign"
             ) from None
         raise InputError(f'--live needs {exc.name}: pip install "vibalign[video]"') from None
-    window = 60 if window is None else window
+    device = int(device) if str(device).isdigit() else device
     _live.live_energy(
         device,
-        window=window,
-        hop=window if hop is None else hop,
+        window=60 if window is None else window,
+        hop=hop,  # None: live_energy's own default
         band=band,
         roi=roi,
         video=video,
@@ -103,7 +103,9 @@ def energy(
     ] = None,
     hop: Annotated[
         int | None,
-        typer.Option("--hop", help="Frames between window starts (default: the window)."),
+        typer.Option(
+            "--hop", help="Frames between window starts (default: the window; --live: window/4)."
+        ),
     ] = None,
     heatmap: Annotated[
         Path | None,
