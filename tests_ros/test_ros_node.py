@@ -277,7 +277,7 @@ def test_vibalign_ros_command_runs_the_node(spinner, topic_prefix):
             str(exe), "ros", "--ros-args",
             "-p", f"image_topic:={topic_prefix}/image",
             "-p", f"energy_topic:={topic_prefix}/energy",
-            "-p", "window:=8",
+            "-p", "window:=20",
         ],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=dict(os.environ),
     )  # fmt: skip
@@ -295,7 +295,7 @@ def test_vibalign_ros_command_runs_the_node(spinner, topic_prefix):
             pub.publish(_img(frame, "mono8"))
             k += 1
             time.sleep(0.02)
-        assert got, "no energy from the vibalign ros process"
+        assert got, f"no energy from the vibalign ros process (exit {proc.poll()})"
         assert all(math.isfinite(v) and v >= 0 for v in got)
     finally:
         proc.send_signal(signal.SIGINT)

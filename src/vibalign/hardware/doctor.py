@@ -54,9 +54,12 @@ def check_extras(names=None) -> dict[str, dict[str, Any]]:
             try:
                 importlib.import_module(mod)
                 report[mod] = _version(dist) or "installed"
-            except Exception as exc:  # ImportError, or a broken native library
+            except ModuleNotFoundError:
                 ok = False
-                report[mod] = f"missing ({type(exc).__name__}: {str(exc).splitlines()[0][:80]})"
+                report[mod] = "missing"
+            except Exception as exc:  # installed but broken (a native library, a hook...)
+                ok = False
+                report[mod] = f"broken ({type(exc).__name__}: {str(exc).splitlines()[0][:80]})"
         out[extra] = {"ok": ok, "purpose": purpose, "modules": report}
     return out
 
@@ -68,6 +71,8 @@ def find_serial_ports() -> list[dict[str, str]]:
         from serial.tools import list_ports
 
         for p in list_ports.comports():
+            if not p.hwid or p.hwid == "n/a":  # legacy on-board UARTs (ttyS*)
+                continue
             ports.append(
                 {"device": p.device, "description": p.description or "", "hwid": p.hwid or ""}
             )

@@ -195,8 +195,12 @@ class URProbeRobot(ProbeRobot):
                 f"cannot connect to the UR controller at {self.host}: {exc} "
                 "(is the robot on, in remote control, and reachable?)"
             ) from exc
-        self.check()
-        self.reference = self.pose()
+        try:
+            self.check()
+            self.reference = self.pose()
+        except BaseException:
+            self.close()
+            raise
         self._planned = self.reference if self.dry_run else None
 
     def close(self) -> None:
