@@ -104,6 +104,7 @@ def test_energy_and_heatmap_topics_carry_the_right_values(spinner, topic_prefix)
                 "window": window,
                 "band": [1.5, 2.5],
                 "roi": [1, 2, 6, 5],
+                "image_reliable": True,
             },
         )
     )
@@ -305,3 +306,46 @@ def test_vibalign_ros_command_runs_the_node(spinner, topic_prefix):
             proc.kill()
             out, _ = proc.communicate()
     assert proc.returncode in (0, -signal.SIGINT), out.decode(errors="replace")[-2000:]
+
+
+def test_connect_ros_devices_drive_restore(spinner, topic_prefix):
+    from vibalign.control import RestoreConfig, restore
+    from vibalign.hardware.ros import connect_ros
+
+    rig_node = spinner.add(Node("sim_rig_b"))
+    rig = SimRig(rig_node, topic_prefix, offset_mm=-2.5, seed=4)
+    rig.start()
+    try:
+        robot, source, vib, node = None, None, None, None
+        robot, source, vib, node = connect_ros(
+            parameter_overrides={
+                "image_topic": topic_prefix + "/image",
+                "target_topic": topic_prefix + "/probe_target",
+                "reached_topic": topic_prefix + "/probe_pose",
+                "restore_service": topic_prefix + "/restore",
+                "energy_topic": topic_prefix + "/energy",
+                "heatmap_topic": topic_prefix + "/heatmap",
+                "window": 20,
+            }
+        )
+        session = restore(robot, source, vib, RestoreConfig(window_frames=20, settle_s=0.05))
+    finally:
+        rig.stop()
+        if node is not None:
+            node.executor.shutdown(timeout_sec=5)
+            node.destroy_node()
+    assert session.status == "converged", session.message
+    assert abs(rig.misalignment) < 0.5
+    lost = [a.frames.meta["frames_lost"] for a in session.acquisitions]
+    assert all(x >= 0 for x in lost)
+
+
+def test_vibalign_ros_bad_parameter_is_one_line():
+    exe = Path(sys.executable).with_name("vibalign")
+    proc = subprocess.run(
+        [str(exe), "ros", "--ros-args", "-p", "window:=8"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert proc.returncode == 2
+    assert "no frequency bin inside band" in proc.stderr
+    assert proc.stderr.strip().splitlines()[-1].startswith("vibalign: error:")

@@ -247,7 +247,15 @@ class RosFrameSource(FrameSource):
             raise DeviceError(f"image size changed during a window: {sorted(shapes)}")
         frames = np.stack([f for f, _ in got[:n]])
         stamps = np.array([s for _, s in got[:n]])
-        return FrameBatch(frames=frames, fs=self._fs, timestamps=stamps, meta={"source": "ros"})
+        gaps = np.diff(stamps)
+        # frames lost on the way show up as stamp gaps longer than the frame period
+        lost = int(np.sum(np.maximum(np.round(gaps * self._fs) - 1, 0))) if n > 1 else 0
+        meta = {
+            "source": "ros",
+            "max_gap_s": float(gaps.max()) if n > 1 else 0.0,
+            "frames_lost": lost,
+        }
+        return FrameBatch(frames=frames, fs=self._fs, timestamps=stamps, meta=meta)
 
 
 class ExternalVibrator(Vibrator):

@@ -53,6 +53,7 @@ PARAMETERS: dict[str, Any] = {
     "frame_timeout_s": 5.0,
     "settle_s": 0.1,
     "vibrator": "external",
+    "image_reliable": False,
 }
 
 
@@ -93,6 +94,7 @@ def create_node(
     from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
     from rclpy.node import Node
     from rclpy.parameter import Parameter
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Image
     from std_msgs.msg import Float64
     from std_srvs.srv import Trigger
@@ -143,8 +145,21 @@ def create_node(
             self.vibrator = vibrator if vibrator is not None else _vibrator_from(p["vibrator"])
             self.heat_pub = self.create_publisher(Image, p["heatmap_topic"], 10)
             self.energy_pub = self.create_publisher(Float64, p["energy_topic"], 10)
+            # best effort (the usual QoS of camera drivers) also hears reliable publishers;
+            # image_reliable:=true asks for every frame when the publisher offers it
+            image_qos = QoSProfile(
+                depth=50,
+                history=HistoryPolicy.KEEP_LAST,
+                reliability=ReliabilityPolicy.RELIABLE
+                if p["image_reliable"]
+                else ReliabilityPolicy.BEST_EFFORT,
+            )
             self.create_subscription(
-                Image, p["image_topic"], self._on_image, 50, callback_group=self.sensor_group
+                Image,
+                p["image_topic"],
+                self._on_image,
+                image_qos,
+                callback_group=self.sensor_group,
             )
             self.create_service(
                 Trigger,
