@@ -46,6 +46,25 @@ FORMAT_VERSION = "1.0"
 _MAJOR = int(FORMAT_VERSION.split(".")[0])
 
 _ACQ = "acquisitions"
+_END_BYTES = 4096
+
+
+def _open_retrying(path: Path, *, attempts: int = 50, wait_s: float = 0.05):
+    """``h5py.File(path, "r+")``, retried while a reader briefly holds a lock on it."""
+    import time
+
+    import h5py
+
+    for i in range(attempts):
+        try:
+            return h5py.File(path, "r+", libver="latest")
+        except OSError:
+            if i == attempts - 1:
+                raise
+            time.sleep(wait_s)
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
 _COMPRESSIONS = ("gzip", "lzf", None)
 
 
@@ -230,6 +249,10 @@ class H5SessionWriter:
         self.compression_level = int(compression_level)
         self.fsync = bool(fsync)
         self._file = None
+        self._began = False
+        self._meta: dict[str, Any] = {}
+        self._config: dict[str, Any] = {}
+        self._created = ""
         self._count = 0
         self._frames_total = 0
         self._json_total = 0
@@ -238,26 +261,40 @@ class H5SessionWriter:
 
     # -- SessionSink -------------------------------------------------------------------
     def begin(self, meta: dict[str, Any], config: dict[str, Any]) -> None:
-        """Create the file with the session's metadata and configuration."""
+        """Take the session's metadata and configuration.
+
+        The file itself is created with the first acquisition (whose frame size and dtype
+        fix the layout), or by :meth:`end` for a session without acquisitions.
+        """
+        if self._began:
+            raise InputError("H5SessionWriter.begin called twice: use one writer per session")
+        self._began = True
+        self._meta = {**environment_meta(), **(meta or {})}
+        self._config = dict(config or {})
+        self._created = _now()
+
+    def _create_file(self, specs: dict[str, tuple[tuple[int, ...], Any]]) -> None:
+        """Write the header and every dataset, then reopen the file in SWMR mode."""
         import h5py
 
-        if self._file is not None:
-            raise InputError("H5SessionWriter.begin called twice: use one writer per session")
         tmp = self.path.with_name(self.path.name + ".partial")
         f = h5py.File(tmp, "w", libver="latest")
         try:
             a = f.attrs
             a["format"] = FORMAT_NAME
             a["format_version"] = FORMAT_VERSION
-            a["created"] = _now()
+            a["created"] = self._created
             a["status"] = "running"
             a["message"] = ""
             a["complete"] = False
             a["ended"] = ""
-            notes = self.notes if self.notes is not None else (meta or {}).get("notes", "")
+            meta = self._meta
+            notes = self.notes if self.notes is not None else meta.get("notes", "")
             a["notes"] = notes if isinstance(notes, str) else _dumps(notes)
-            a["config"] = _dumps(config or {})
-            a["meta"] = _dumps({**environment_meta(), **(meta or {})})
+            a["config"] = _dumps(self._config)
+            a["meta"] = _dumps(meta)
+            # the end record: fixed-size so it can be written in SWMR mode
+            f.create_dataset("end_record", shape=(_END_BYTES,), dtype=np.uint8)
             g = f.create_group(_ACQ)
             g.create_dataset("count", data=np.zeros(1, np.int64))
             self._table(g, "energy", (), np.float64)
@@ -275,21 +312,24 @@ class H5SessionWriter:
             g.create_dataset(
                 "record_json", shape=(0,), maxshape=(None,), dtype=np.uint8, chunks=(16384,)
             )
+            self._create_growable(f, specs)
             f.flush()
             f.close()
         except BaseException:
             f.close()
             tmp.unlink(missing_ok=True)
             raise
-        # the file appears under its name only once its header is complete
+        # the file appears under its name only once its layout is complete
         os.replace(tmp, self.path)
-        self._file = h5py.File(self.path, "r+", libver="latest")
+        self._file = _open_retrying(self.path)
         self._file.swmr_mode = True
 
     def add(self, acquisition: Acquisition) -> None:
         """Append one completed acquisition and flush it to disk."""
-        if self._file is None:
+        if not self._began:
             raise InputError("H5SessionWriter.add before begin: call begin(meta, config) first")
+        if self._ended:
+            raise InputError("H5SessionWriter.add after end: the session file is closed")
         if self._failed:
             raise OSError(errno.EIO, f"session file {self.path} is no longer written to")
         try:
@@ -306,27 +346,40 @@ class H5SessionWriter:
             ) from exc
 
     def end(self, status: str, message: str = "") -> None:
-        """Close the file and mark it complete with the session's final status."""
+        """Mark the session ended with its final status and close the file."""
         import h5py
 
         if self._ended:
             return
         self._ended = True
+        if self._file is None and not self._failed:
+            if not self._began:
+                self.begin({}, {})
+            self._create_file({})
         if self._file is None:
             return
+        record = {"status": str(status), "message": str(message), "ended": _now()}
+        blob = _dumps(record).encode("utf-8")[: _END_BYTES - 1]
         try:
-            self._file.flush()
+            buf = np.zeros(_END_BYTES, np.uint8)
+            buf[: len(blob)] = np.frombuffer(blob, np.uint8)
+            self._file["end_record"][:] = buf  # a dataset write: allowed under SWMR
+            self._flush()
+        finally:
+            try:
+                self._file.close()
+            finally:
+                self._file = None
+        # the same facts as root attributes, for h5dump/HDFView users (best effort: a
+        # reader holding the file open can prevent it; end_record is what counts)
+        try:
+            with h5py.File(self.path, "r+", libver="latest") as f:
+                f.attrs["status"] = record["status"]
+                f.attrs["message"] = record["message"]
+                f.attrs["ended"] = record["ended"]
+                f.attrs["complete"] = True
         except OSError:
             pass
-        self._file.close()
-        self._file = None
-        # attributes are rewritten outside SWMR mode, after a clean close
-        with h5py.File(self.path, "r+", libver="latest") as f:
-            f.attrs["status"] = str(status)
-            f.attrs["message"] = str(message)
-            f.attrs["ended"] = _now()
-            f.attrs["complete"] = True
-            f.flush()
         self._sync_path()
 
     def close(self) -> None:
@@ -368,14 +421,30 @@ class H5SessionWriter:
             return {"compression": "lzf"}
         return {}
 
+    def _create_growable(self, f, specs: dict[str, tuple[tuple[int, ...], Any]]) -> None:
+        for name, (shape, dtype) in specs.items():
+            kw = self._filters() if len(shape) == 2 else {}
+            fill = np.nan if np.dtype(dtype).kind == "f" else 0
+            f.create_dataset(
+                name,
+                shape=(0, *shape),
+                maxshape=(None, *shape),
+                dtype=dtype,
+                chunks=(1, *shape) if shape else (4096,),
+                fillvalue=fill,
+                **kw,
+            )
+
     def _ensure(self, specs: dict[str, tuple[tuple[int, ...], Any]]) -> None:
         """Check or create growable datasets ``{name: (row shape, dtype)}``.
 
-        SWMR forbids creating objects, so missing ones are created after a clean close
-        and the file is reopened in SWMR mode (once per session in practice).
+        The first acquisition creates the file with them.  SWMR forbids creating objects
+        later, so a kind of data that first appears mid-session (rare) is created after a
+        clean close and the file is reopened in SWMR mode.
         """
-        import h5py
-
+        if self._file is None:
+            self._create_file(specs)
+            return
         missing = {}
         for name, (shape, dtype) in specs.items():
             if name not in self._file:
@@ -395,19 +464,9 @@ class H5SessionWriter:
             return
         self._file.flush()
         self._file.close()
-        f = h5py.File(self.path, "r+", libver="latest")
-        for name, (shape, dtype) in missing.items():
-            kw = self._filters() if len(shape) == 2 else {}
-            fill = np.nan if np.dtype(dtype).kind == "f" else 0
-            f.create_dataset(
-                name,
-                shape=(0, *shape),
-                maxshape=(None, *shape),
-                dtype=dtype,
-                chunks=(1, *shape) if shape else (4096,),
-                fillvalue=fill,
-                **kw,
-            )
+        self._file = None
+        f = _open_retrying(self.path)
+        self._create_growable(f, missing)
         f.flush()
         f.swmr_mode = True
         self._file = f
@@ -586,6 +645,12 @@ class SessionFile:
         self.complete = bool(a.get("complete", False))
         self.created = _str(a.get("created", ""))
         self.ended = _str(a.get("ended", ""))
+        if "end_record" in self._f:
+            raw = self._f["end_record"][:].tobytes().rstrip(b"\0")
+            if raw:
+                end = json.loads(raw.decode("utf-8"))
+                self.status, self.message = end["status"], end["message"]
+                self.ended, self.complete = end["ended"], True
         self.meta = _decode(json.loads(_str(a.get("meta", "{}"))))
         self.config = _decode(json.loads(_str(a.get("config", "{}"))))
         notes = _str(a.get("notes", ""))

@@ -21,6 +21,7 @@ def plot_session(session, *, fig=None):
     fig : matplotlib.figure.Figure
     """
     from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
 
     if fig is None:
         fig = Figure(figsize=(9, 7.5), layout="constrained")
@@ -59,6 +60,7 @@ def plot_session(session, *, fig=None):
         ax_c.legend(loc="best", fontsize="small")
     ax_c.set_ylabel("move")
     ax_c.set_xlabel("acquisition")
+    ax_c.xaxis.set_major_locator(MaxNLocator(integer=True))
 
     if heat is not None:
         im = ax_h.imshow(heat, cmap="inferno", aspect="auto")

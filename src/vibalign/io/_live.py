@@ -1,0 +1,202 @@
+"""``vibalign energy --live DEVICE``: the running vibration-energy metric of a capture."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+from .._errors import FrameTimeoutError, InputError
+
+__all__ = ["live_energy"]
+
+
+def _open_source(device, *, fps, roi, source=None):
+    if source is not None:
+        return source
+    from ..hardware.capture import CaptureFrameSource
+
+    return CaptureFrameSource(device, fps=fps, roi=roi)
+
+
+def live_energy(
+    device,
+    *,
+    window: int = 60,
+    hop: int | None = None,
+    band=(1.5, 2.5),
+    roi=None,
+    video=None,
+    fps: float | None = None,
+    json_output: bool = False,
+    duration: float | None = None,
+    max_frames: int | None = None,
+    source=None,
+    display: bool | None = None,
+) -> dict[str, Any]:
+    """Stream a capture device through :class:`~vibalign.energy.StreamingEnergy`.
+
+    Frames are read one by one from a :class:`~vibalign.hardware.capture.CaptureFrameSource`;
+    every ``hop`` frames (once ``window`` frames are in) the metric E_avg of the last
+    ``window`` frames is computed and shown on stderr (a rich live line on a terminal,
+    plain lines otherwise).  The run ends after ``duration`` seconds of frames or
+    ``max_frames`` frames, when a video file ends, or on Ctrl-C.
+
+    Parameters
+    ----------
+    device : int or str
+        Capture device index, ``/dev/videoN`` path, or a video file.
+    window : int
+        Frames per heatmap.
+    hop : int, optional
+        Frames between metric updates (default: ``window // 4``, at least 1).
+    band : (2,) tuple of float
+        Pass band in Hz.
+    roi : (4,) tuple of int, optional
+        ``(x, y, w, h)`` pixels of the captured frame to keep (the ultrasound image).
+    video : str or Path, optional
+        Also write an MP4 of ``[B-mode | heatmap]`` (one picture per frame after the
+        first window).
+    fps : float, optional
+        Frame rate to request and assume (Hz); default: what the device reports.
+    json_output : bool
+        Print one JSON object on stdout at the end (else a one-line summary).
+    duration : float, optional
+        Seconds of frames to read (``frames / fs``).
+    max_frames : int, optional
+        Frames to read.
+    source : FrameSource, optional
+        Use this source instead of opening ``device`` (tests, simulator).
+    display : bool, optional
+        Force the rich live display on or off (default: on when stderr is a terminal).
+
+    Returns
+    -------
+    summary : dict
+        ``device, fs, window, hop, frames, metrics`` (list of ``{"frame", "t",
+        "energy"}``), ``last``, ``max``, ``dropped``, ``duplicated``, ``effective_fs``,
+        ``status``.
+    """
+    from ..energy import StreamingEnergy, validate_band
+
+    window = int(window)
+    if window < 2:
+        raise InputError(f"--window must be at least 2 frames, got {window}")
+    hop = max(1, window // 4) if hop is None else int(hop)
+    if hop < 1:
+        raise InputError(f"--hop must be at least 1 frame, got {hop}")
+    band = validate_band(band)
+    if roi is not None:
+        roi = tuple(int(v) for v in roi)
+    src = _open_source(device, fps=fps, roi=roi, source=source)
+    # a capture opened here crops the ROI itself; a given source is measured inside it
+    metric_roi = roi if source is not None else None
+    metrics: list[dict[str, Any]] = []
+    status = "ok"
+    frames = 0
+    writer = None
+    live = None
+    show = sys.stderr.isatty() if display is None else bool(display)
+    with src:
+        fs = float(src.fs)
+        stream = StreamingEnergy(src.frame_shape, fs=fs, window=window, band=band)
+        if video is not None:
+            from ..viz import SideBySideVideoWriter
+
+            writer = SideBySideVideoWriter(video, fs=fs)
+        heat = None
+        last = None
+        if show:
+            from rich.console import Console
+            from rich.live import Live
+
+            live = Live(console=Console(stderr=True), refresh_per_second=8, transient=False)
+            live.start()
+        t_start = time.monotonic()
+        try:
+            while True:
+                if max_frames is not None and frames >= max_frames:
+                    break
+                if duration is not None and frames / fs >= duration:
+                    break
+                try:
+                    batch = src.acquire(1)
+                except FrameTimeoutError as exc:
+                    if getattr(src, "is_file", False) or "replay ended" in str(exc):
+                        status = "source_ended"
+                    else:
+                        status = "frame_timeout"
+                        print(f"vibalign: warning: {exc}", file=sys.stderr)
+                    break
+                frame = batch.frames[0]
+                stream.push(frame)
+                frames += 1
+                if stream.ready and (frames - window) % hop == 0:
+                    heat = stream.heatmap
+                    from ..energy import energy_metric
+
+                    last = energy_metric(heat, roi=metric_roi)
+                    t = float(batch.timestamps[0]) if batch.timestamps is not None else frames / fs
+                    metrics.append({"frame": frames, "t": t, "energy": last})
+                    stats = getattr(src, "stats", {})
+                    line = (
+                        f"E_avg {last:10.4g}  frame {frames:6d}  "
+                        f"dropped {stats.get('dropped', 0)}  "
+                        f"duplicated {stats.get('duplicated', 0)}"
+                    )
+                    if live is not None:
+                        live.update(line)
+                    elif not json_output:
+                        print(line, file=sys.stderr)
+                if writer is not None and heat is not None:
+                    writer.write(frame, heat, metric=last)
+        except KeyboardInterrupt:
+            status = "interrupted"
+        finally:
+            if live is not None:
+                live.stop()
+            if writer is not None:
+                writer.close()
+        stats = dict(getattr(src, "stats", {}))
+    energies = [m["energy"] for m in metrics]
+    summary = {
+        "device": device if isinstance(device, (int, str)) else str(device),
+        "fs": fs,
+        "window": window,
+        "hop": hop,
+        "band": list(band),
+        "roi": list(roi) if roi else None,
+        "frames": frames,
+        "wall_s": time.monotonic() - t_start,
+        "metrics": metrics,
+        "last": energies[-1] if energies else None,
+        "max": max(energies) if energies else None,
+        "dropped": stats.get("dropped", 0),
+        "duplicated": stats.get("duplicated", 0),
+        "effective_fs": stats.get("effective_fs"),
+        "video": str(video) if video is not None else None,
+        "status": status,
+    }
+    if json_output:
+        sys.stdout.write(json.dumps(_finite(summary), allow_nan=False) + "\n")
+        sys.stdout.flush()
+    else:
+        last_txt = f"{summary['last']:.4g}" if summary["last"] is not None else "n/a"
+        print(
+            f"{frames} frames at {fs:g} Hz, {len(metrics)} metrics, last E_avg {last_txt}, "
+            f"dropped {summary['dropped']}, duplicated {summary['duplicated']} ({status})"
+        )
+    return summary
+
+
+def _finite(obj):
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_finite(v) for v in obj]
+    return obj
