@@ -1,0 +1,202 @@
+"""Simulated devices: the robot, the frame source and the vibrator of a :class:`SimWorld`.
+
+Each subclasses its Protocol from :mod:`vibalign.hardware.base` and shares the world's
+clock.  They start connected (the world is live) and support fault injection for tests.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .._errors import (
+    DeviceError,
+    FrameTimeoutError,
+    InputError,
+    RobotFaultError,
+    VibratorFaultError,
+)
+from .._types import FrameBatch, Pose, ProbeMove
+from ..hardware.base import FrameSource, ProbeRobot, Vibrator
+
+if TYPE_CHECKING:
+    from ._world import SimWorld
+
+__all__ = ["SimFrameSource", "SimProbeRobot", "SimVibrator"]
+
+
+class _SimDevice:
+    _name = "device"
+
+    def __init__(self, world: SimWorld):
+        self._world = world
+        self._connected = True
+
+    def connect(self) -> None:
+        self._connected = True
+
+    def close(self) -> None:
+        self._connected = False
+
+    @property
+    def is_connected(self) -> bool:
+        return self._connected
+
+    def _require(self) -> None:
+        if not self._connected:
+            raise DeviceError(f"simulated {self._name} is closed; call connect() first")
+
+
+class SimProbeRobot(_SimDevice, ProbeRobot):
+    """A robot holding the probe: bounded relative moves in the probe frame.
+
+    Moves turn about the configured pivot (``RobotConfig.pivot_mm``).  A move longer than
+    ``max_step_mm`` / ``max_step_deg`` or leaving the workspace is scaled down, and the
+    move actually made is returned.  Moves take simulated time.
+    """
+
+    _name = "robot"
+
+    def __init__(self, world: SimWorld):
+        super().__init__(world)
+        self._fault: str | None = None
+        self.moves: list[tuple[ProbeMove, ProbeMove]] = []  # (requested, made)
+        self.stops = 0
+
+    def pose(self) -> Pose:
+        self._require()
+        return self._world.pose
+
+    def inject_fault(self, message: str = "protective stop") -> None:
+        """Make the next :meth:`move` raise :class:`~vibalign.RobotFaultError`."""
+        self._fault = str(message)
+
+    def _inside(self, pose: Pose) -> bool:
+        rc = self._world.robot_config
+        piv = self._world.pivot_world(pose)
+        drift = self._world._drift_mm()
+        off = piv - np.array([0.0, drift, 0.0]) - np.asarray(rc.pivot_mm)
+        tilt = np.degrees(np.linalg.norm(Pose(rotation=pose.rotation).rotvec_deg) * np.pi / 180)
+        return bool(np.linalg.norm(off) <= rc.workspace_mm + 1e-9 and tilt <= rc.workspace_deg)
+
+    def move(self, move: ProbeMove) -> ProbeMove:
+        """Execute ``move`` (clipped to the step and workspace limits); return what was made."""
+        self._require()
+        if not isinstance(move, ProbeMove):
+            raise InputError(f"move: expected a ProbeMove, got {type(move).__name__}")
+        if self._fault is not None:
+            msg, self._fault = self._fault, None
+            self.stop()
+            raise RobotFaultError(f"simulated robot fault: {msg}")
+        rc = self._world.robot_config
+        t = np.asarray(move.translation_mm)
+        r = np.asarray(move.rotation_deg)
+        scale = 1.0
+        nt, nr = float(np.linalg.norm(t)), float(np.linalg.norm(r))
+        if nt > rc.max_step_mm:
+            scale = min(scale, rc.max_step_mm / nt)
+        if nr > rc.max_step_deg:
+            scale = min(scale, rc.max_step_deg / nr)
+
+        def target(sc: float) -> Pose:
+            m = ProbeMove(tuple(t * sc), tuple(r * sc))
+            return self._world.pose.moved(m, pivot_mm=rc.pivot_mm)
+
+        if not self._inside(target(scale)):
+            lo, hi = 0.0, scale
+            for _ in range(40):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if self._inside(target(mid)) else (lo, mid)
+            scale = lo
+        made = ProbeMove(tuple(t * scale), tuple(r * scale))
+        self._world.set_pose(target(scale))
+        dur = max(
+            float(np.linalg.norm(made.translation_mm)) / rc.speed_mm_s,
+            float(np.linalg.norm(made.rotation_deg)) / rc.speed_deg_s,
+        )
+        self._world.advance(dur + (rc.settle_s if not made.is_zero else 0.0))
+        self.moves.append((move, made))
+        return made
+
+    def stop(self) -> None:
+        """Halt motion (moves are atomic here, so this only counts); always safe."""
+        self.stops += 1
+
+
+class SimFrameSource(_SimDevice, FrameSource):
+    """Frames of the simulated probe at its current pose."""
+
+    _name = "frame source"
+
+    def __init__(self, world: SimWorld):
+        super().__init__(world)
+        self._timeout = False
+
+    @property
+    def fs(self) -> float:
+        return float(self._world.imaging.fs)
+
+    @property
+    def frame_shape(self) -> tuple[int, int]:
+        return tuple(self._world.imaging.shape)  # type: ignore[return-value]
+
+    def inject_timeout(self) -> None:
+        """Make the next :meth:`acquire` raise :class:`~vibalign.FrameTimeoutError`."""
+        self._timeout = True
+
+    def acquire(self, n_frames: int) -> FrameBatch:
+        self._require()
+        if self._timeout:
+            self._timeout = False
+            self._world.advance(1.0)
+            raise FrameTimeoutError("simulated frame source: no frame within 1.0 s")
+        return self._world.acquire(n_frames)
+
+
+class SimVibrator(_SimDevice, Vibrator):
+    """The needle vibrator: turns the shaft +-amplitude_deg at frequency_hz."""
+
+    _name = "vibrator"
+
+    def __init__(self, world: SimWorld):
+        super().__init__(world)
+        self._running = False
+        self._f = 2.0
+        self._amp = 10.0
+        self._fault: str | None = None
+
+    @property
+    def running(self) -> bool:
+        return self._running
+
+    @property
+    def frequency_hz(self) -> float:
+        return self._f
+
+    @property
+    def amplitude_deg(self) -> float:
+        return self._amp
+
+    def inject_fault(self, message: str = "motor controller not answering") -> None:
+        """Make the next :meth:`start` raise :class:`~vibalign.VibratorFaultError`."""
+        self._fault = str(message)
+
+    def start(self, *, frequency_hz: float = 2.0, amplitude_deg: float = 10.0) -> None:
+        self._require()
+        if self._fault is not None:
+            msg, self._fault = self._fault, None
+            self._running = False
+            raise VibratorFaultError(f"simulated vibrator fault: {msg}")
+        f, a = float(frequency_hz), float(amplitude_deg)
+        if not (math.isfinite(f) and 0.0 < f <= 50.0):
+            raise InputError(f"vibrator: frequency_hz must be in (0, 50] Hz, got {frequency_hz}")
+        if not (math.isfinite(a) and 0.0 < a <= 45.0):
+            raise InputError(
+                f"vibrator: amplitude_deg must be in (0, 45] degrees, got {amplitude_deg}"
+            )
+        self._f, self._amp, self._running = f, a, True
+
+    def stop(self) -> None:
+        self._running = False

@@ -1,0 +1,166 @@
+"""The imaging chain: splatting scatterers into an IQ image, the PSF, node interpolation,
+noise and log compression.  Pure functions over arrays."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.fft
+
+__all__ = [
+    "barycentric_weights",
+    "chebyshev_nodes",
+    "fourier_shift",
+    "log_compress",
+    "nodes_needed",
+    "psf_transfer",
+    "splat_iq",
+]
+
+
+def chebyshev_nodes(n: int) -> np.ndarray:
+    """The ``n`` Chebyshev points of the first kind on [-1, 1] (descending)."""
+    j = np.arange(n)
+    return np.cos((2 * j + 1) * np.pi / (2 * n))
+
+
+def barycentric_weights(u, n: int) -> np.ndarray:
+    """Lagrange interpolation weights at the Chebyshev nodes for abscissae ``u``.
+
+    Parameters
+    ----------
+    u : (T,) array_like
+        Points in [-1, 1] (normalised vibration phase).
+    n : int
+        Number of nodes.
+
+    Returns
+    -------
+    L : (T, n) ndarray
+        ``f(u_t) ~= sum_j L[t, j] f(x_j)``; each row sums to 1.
+    """
+    u = np.atleast_1d(np.asarray(u, float))
+    if n == 1:
+        return np.ones((u.size, 1))
+    x = chebyshev_nodes(n)
+    j = np.arange(n)
+    w = (-1.0) ** j * np.sin((2 * j + 1) * np.pi / (2 * n))
+    diff = u[:, None] - x[None, :]
+    exact = np.isclose(diff, 0.0, atol=1e-14)
+    diff[exact] = 1.0
+    terms = w[None, :] / diff
+    out = terms / terms.sum(axis=1, keepdims=True)
+    rows = exact.any(axis=1)
+    if rows.any():
+        out[rows] = exact[rows].astype(float)
+    return out
+
+
+def nodes_needed(phase_swing_rad: float, *, tol: float = 1e-3) -> int:
+    """Chebyshev nodes for interpolating ``exp(i*Phi*u)`` on [-1, 1] within ``tol``.
+
+    Uses the Bernstein bound ``2 (Phi/2)^n / n!`` for the degree ``n - 1`` interpolant.
+    """
+    half = max(float(phase_swing_rad), 1e-6) / 2.0
+    for n in range(1, 64):
+        if 2.0 * half**n / math.factorial(n) < tol:
+            return max(n, 3)
+    return 64
+
+
+def psf_transfer(shape, pixel_mm, sigma_axial_mm, sigma_lateral_mm) -> np.ndarray:
+    """DFT of the sampled Gaussian envelope PSF centred on pixel (0, 0).
+
+    Parameters
+    ----------
+    shape : (Hp, Wp) tuple of int
+        Padded grid size.
+    pixel_mm : (dz, dx) tuple of float
+
+    Returns
+    -------
+    H : (Hp, Wp) ndarray of complex64
+        ``fft2`` of ``exp(-z^2/2 sz^2 - x^2/2 sx^2)`` with circular indexing.
+    """
+    hp, wp = shape
+    dz, dx = pixel_mm
+    iz = np.fft.fftfreq(hp, 1.0 / hp)  # 0, 1, ..., -1 (circular offsets in pixels)
+    ix = np.fft.fftfreq(wp, 1.0 / wp)
+    kz = np.exp(-0.5 * (iz * dz / sigma_axial_mm) ** 2)
+    kx = np.exp(-0.5 * (ix * dx / sigma_lateral_mm) ** 2)
+    return np.outer(np.fft.fft(kz), np.fft.fft(kx)).astype(np.complex64)
+
+
+def splat_iq(rows, cols, values, shape) -> np.ndarray:
+    """Bilinear splat of complex point values onto a grid.
+
+    Parameters
+    ----------
+    rows, cols : (N,) ndarray of float
+        Fractional pixel coordinates; points outside ``[0, H-1) x [0, W-1)`` are dropped.
+    values : (N,) ndarray of complex
+    shape : (H, W) tuple of int
+
+    Returns
+    -------
+    grid : (H, W) ndarray of complex64
+    """
+    h, w = shape
+    keep = (rows >= 0) & (rows < h - 1) & (cols >= 0) & (cols < w - 1)
+    r = rows[keep]
+    c = cols[keep]
+    v = values[keep]
+    r0 = r.astype(np.int64)
+    c0 = c.astype(np.int64)
+    fr = (r - r0).astype(np.float32)
+    fc = (c - c0).astype(np.float32)
+    base = r0 * w + c0
+    idx = np.concatenate([base, base + 1, base + w, base + w + 1])
+    wts = np.concatenate([(1 - fr) * (1 - fc), (1 - fr) * fc, fr * (1 - fc), fr * fc])
+    vv = np.concatenate([v, v, v, v]) * wts
+    re = np.bincount(idx, weights=vv.real, minlength=h * w)
+    im = np.bincount(idx, weights=vv.imag, minlength=h * w)
+    out = np.empty(h * w, np.complex64)
+    out.real = re
+    out.imag = im
+    return out.reshape(h, w)
+
+
+def fourier_shift(iq: np.ndarray, shifts_px: np.ndarray, k0_dz: float) -> np.ndarray:
+    """Shift IQ images rigidly by sub-pixel amounts (Fourier shift theorem).
+
+    Parameters
+    ----------
+    iq : (T, H, W) ndarray of complex
+    shifts_px : (T, 2) ndarray
+        ``(rows, cols)`` shift of the content in pixels (positive = deeper / right).
+    k0_dz : float
+        ``2 * k0 * dz``: carrier phase per row of axial shift (a deeper scatterer has a
+        later echo, hence a carrier phase ``-2 k0 dz``).
+
+    Returns
+    -------
+    shifted : (T, H, W) ndarray of complex64
+    """
+    _t, h, w = iq.shape
+    fz = np.fft.fftfreq(h)[None, :, None]
+    fx = np.fft.fftfreq(w)[None, None, :]
+    sz = shifts_px[:, 0][:, None, None]
+    sx = shifts_px[:, 1][:, None, None]
+    spec = scipy.fft.fft2(iq, axes=(1, 2), workers=-1)
+    ramp = np.exp(-2j * np.pi * (fz * sz + fx * sx)).astype(np.complex64)
+    out = scipy.fft.ifft2(spec * ramp, axes=(1, 2), workers=-1)
+    carrier = np.exp(-1j * k0_dz * shifts_px[:, 0]).astype(np.complex64)
+    return (out * carrier[:, None, None]).astype(np.complex64)
+
+
+def log_compress(iq, *, reference: float, dynamic_range_db: float) -> np.ndarray:
+    """Envelope and log compression to grey levels in [0, 255] (float32).
+
+    ``reference`` is the envelope mapped to 255; ``dynamic_range_db`` below it maps to 0.
+    """
+    p = iq.real.astype(np.float32) ** 2 + iq.imag.astype(np.float32) ** 2
+    db = 10.0 * np.log10(np.maximum(p, np.float32(1e-30))) - np.float32(20 * math.log10(reference))
+    g = (db + np.float32(dynamic_range_db)) * np.float32(255.0 / dynamic_range_db)
+    return np.clip(g, 0.0, 255.0)
