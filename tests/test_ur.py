@@ -187,3 +187,33 @@ def test_state_summary(arm):
     assert st["safety_mode"] == "NORMAL" and st["connected"] is True
     assert np.allclose(st["probe_pose"][:3], [400.0, -100.0, 300.0])
     assert isinstance(Pose(), Pose)
+
+
+def test_double_mirrors_the_real_ur_rtde_api():
+    """Every call the adapter makes exists on the real classes (when ur_rtde is installed)."""
+    rtde_control = pytest.importorskip("rtde_control")
+    rtde_receive = pytest.importorskip("rtde_receive")
+    import inspect
+
+    import ur_double
+
+    pairs = [
+        (rtde_control.RTDEControlInterface, ur_double.RTDEControlInterface),
+        (rtde_receive.RTDEReceiveInterface, ur_double.RTDEReceiveInterface),
+    ]
+    for real, double in pairs:
+        for name, member in vars(double).items():
+            if name.startswith("_") or not callable(member):
+                continue
+            assert hasattr(real, name), f"{real.__name__} has no {name}"
+            # pybind11 puts the signature in the docstring: same parameter names, in order
+            doc = getattr(real, name).__doc__ or ""
+            params = [p for p in inspect.signature(member).parameters if p != "self"]
+            sig = next((ln for ln in doc.splitlines() if ln.startswith(f"{name}(")), "")
+            if name == "moveL":
+                sig = next(ln for ln in doc.splitlines() if "pose: list[float], speed" in ln)
+            for p in params:
+                assert f"{p}:" in sig, f"{real.__name__}.{name}: no parameter {p} in {sig}"
+        init_doc = real.__init__.__doc__
+        for p in list(inspect.signature(double.__init__).parameters)[1:]:
+            assert f"{p}:" in init_doc, f"{real.__name__}(): no parameter {p}"
