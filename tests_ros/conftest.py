@@ -71,10 +71,10 @@ class Spinner:
     def close(self):
         self._stop.set()
         self.thread.join(5)
+        # let callbacks in flight finish before their nodes go away
+        self.executor.shutdown(timeout_sec=5)
         for n in self.nodes:
-            self.executor.remove_node(n)
             n.destroy_node()
-        self.executor.shutdown()
 
 
 @pytest.fixture
