@@ -49,6 +49,20 @@ _ACQ = "acquisitions"
 _END_BYTES = 4096
 
 
+_POOL = None
+
+
+def _deflate_pool():
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(
+            max_workers=max(1, min(8, os.cpu_count() or 1)), thread_name_prefix="vibalign-deflate"
+        )
+    return _POOL
+
+
 def _open_retrying(path: Path, *, attempts: int = 50, wait_s: float = 0.05):
     """``h5py.File(path, "r+")``, retried while a reader briefly holds a lock on it."""
     import time
@@ -423,7 +437,9 @@ class H5SessionWriter:
 
     def _create_growable(self, f, specs: dict[str, tuple[tuple[int, ...], Any]]) -> None:
         for name, (shape, dtype) in specs.items():
-            kw = self._filters() if len(shape) == 2 else {}
+            # frames are compressed; heatmaps (float64 noise mantissas, ~1.05x with gzip:
+            # benchmarks/bench_record.py) and the small tables are stored as they are
+            kw = self._filters() if name == "frames" else {}
             fill = np.nan if np.dtype(dtype).kind == "f" else 0
             f.create_dataset(
                 name,
@@ -470,6 +486,25 @@ class H5SessionWriter:
         f.flush()
         f.swmr_mode = True
         self._file = f
+
+    def _write_frames(self, ds, start: int, frames: np.ndarray) -> None:
+        """Write frames ``start...``; gzip chunks are compressed in parallel threads.
+
+        zlib releases the GIL, so the frames of a window are deflated on all cores and
+        written with ``write_direct_chunk`` (one chunk per frame, the exact bytes HDF5's
+        own deflate filter would store).
+        """
+        if self.compression != "gzip" or len(frames) < 2:
+            ds[start : start + len(frames)] = frames
+            return
+        import zlib
+
+        level = self.compression_level
+        pool = _deflate_pool()
+        arr = np.ascontiguousarray(frames)
+        blobs = pool.map(lambda k: zlib.compress(arr[k].data, level), range(len(arr)))
+        for k, blob in enumerate(blobs):
+            ds.id.write_direct_chunk((start + k, 0, 0), blob, filter_mask=0)
 
     @staticmethod
     def _grow(ds, n: int) -> int:
@@ -521,7 +556,7 @@ class H5SessionWriter:
             frames_ds, ts_ds = f["frames"], f["frame_timestamps"]
             count = len(batch)
             s = self._grow(frames_ds, count)
-            frames_ds[s : s + count] = batch.frames
+            self._write_frames(frames_ds, s, batch.frames)
             self._grow(ts_ds, count)
             ts = np.full(count, np.nan) if batch.timestamps is None else batch.timestamps
             ts_ds[s : s + count] = ts
