@@ -13,6 +13,14 @@ turning shaft.  See ``docs/simulator.md``.
 from ._beam import ElevationBeam, elevation_profile
 from ._config import PRESETS, ImagingConfig, NuisanceConfig, RobotConfig, SceneConfig
 from ._devices import SimFrameSource, SimProbeRobot, SimVibrator
+from ._sequence import (
+    SweepResult,
+    attenuation_sweep,
+    plot_attenuation,
+    plot_montage,
+    simulate_sequence,
+    write_sequence,
+)
 from ._world import SimWorld
 
 __all__ = [
@@ -26,5 +34,11 @@ __all__ = [
     "SimProbeRobot",
     "SimVibrator",
     "SimWorld",
+    "SweepResult",
+    "attenuation_sweep",
     "elevation_profile",
+    "plot_attenuation",
+    "plot_montage",
+    "simulate_sequence",
+    "write_sequence",
 ]

@@ -194,7 +194,7 @@ class SimWorld:
         yax = self._pose.rotation[:, 1]
         rot = math.degrees(math.atan2(-yax[0], yax[1]))
         off = float(self.pivot_world()[1] - self._drift_mm())
-        return {"offset_mm": off, "rotation_deg": float(rot)}
+        return {"offset_mm": off + 0.0, "rotation_deg": float(rot) + 0.0}
 
     def misalign(self, *, offset_mm: float = 0.0, rotation_deg: float = 0.0) -> None:
         """Put the probe at this misalignment (turned about the pivot, then offset)."""
