@@ -139,6 +139,14 @@ def test_heartbeat_keeps_motor_running_and_silence_stops_it(served):
     st = raw.req("status", rid=2)["result"]
     assert st["running"] is False and st["stopped_by"] == "watchdog"
     raw.close()
+    _wait(lambda: srv._client_thread is None or not srv._client_thread.is_alive())
+    late = RemoteVibrator(*srv.address)
+    late.connect()
+    with pytest.raises(VibratorFaultError, match="watchdog"):
+        late.check()  # the PC learns why the motor stopped
+    late.start()
+    late.check()
+    late.close()
 
 
 def test_disconnect_stops_motor(served):

@@ -438,6 +438,17 @@ class RemoteVibrator(Vibrator):
             return
         self._request("stop")
 
+    def check(self) -> None:
+        """Raise :class:`~vibalign.VibratorFaultError` if the server's vibrator stopped on
+        a fault or by its watchdog, or the link is lost."""
+        if self._lost is not None:
+            raise VibratorFaultError(self._lost)
+        st = self.status()
+        if st.get("fault"):
+            raise VibratorFaultError(f"vibrator server: {st['fault']}")
+        if not st.get("running") and st.get("stopped_by") in ("watchdog", "fault", "disconnect"):
+            raise VibratorFaultError(f"vibrator server stopped the motor ({st['stopped_by']})")
+
     def status(self) -> dict[str, Any]:
         """The server's vibrator state (running, f, amplitude, fault, stopped_by, values)."""
         return self._request("status")
