@@ -72,6 +72,8 @@ class Spinner:
         self._stop.set()
         self.thread.join(5)
         # let callbacks in flight finish before their nodes go away
+        for n in self.nodes:
+            self.executor.remove_node(n)
         self.executor.shutdown(timeout_sec=5)
         for n in self.nodes:
             n.destroy_node()

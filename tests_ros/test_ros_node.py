@@ -349,3 +349,83 @@ def test_vibalign_ros_bad_parameter_is_one_line():
     assert proc.returncode == 2
     assert "no frequency bin inside band" in proc.stderr
     assert proc.stderr.strip().splitlines()[-1].startswith("vibalign: error:")
+
+
+class SimWorldRig:
+    """The package's simulator behind ROS: a robot bridge node and a B-mode publisher."""
+
+    def __init__(self, node, prefix, world):
+        from vibalign.hardware._limits import move_between
+
+        self.world, self.node = world, node
+        self._move_between = move_between
+        self.lock = threading.Lock()
+        self.img_pub = node.create_publisher(Image, prefix + "/image", 50)
+        self.pose_pub = node.create_publisher(PoseStamped, prefix + "/probe_pose", 10)
+        node.create_subscription(PoseStamped, prefix + "/probe_target", self._on_target, 10)
+        node.create_timer(0.1, self._publish_pose)
+        self._halt = threading.Event()
+        self.thread = threading.Thread(target=self._frames, daemon=True)
+
+    def _on_target(self, msg):
+        target = msg_to_pose(msg)
+        with self.lock:
+            robot = self.world.robot
+            robot.move(self._move_between(robot.pose(), target))
+        self._publish_pose()
+
+    def _publish_pose(self):
+        with self.lock:
+            pose = self.world.robot.pose()
+        self.pose_pub.publish(pose_to_msg(pose, PoseStamped(), frame_id="base_link"))
+
+    def _frames(self):
+        while not self._halt.is_set():
+            with self.lock:
+                batch = self.world.source.acquire(1)
+            msg = _img(batch.frames[0], "mono8")
+            msg.header.stamp = stamp(float(batch.timestamps[0]))
+            self.img_pub.publish(msg)
+            time.sleep(0.002)
+
+    def start(self):
+        self.thread.start()
+
+    def stop(self):
+        self._halt.set()
+        self.thread.join(5)
+
+
+@pytest.mark.slow
+def test_restore_with_the_simulator_behind_ros(spinner, topic_prefix):
+    sim = pytest.importorskip("vibalign.sim")
+    world = sim.SimWorld.create(seed=0, offset_mm=2.5, preset="small")
+    rig = SimWorldRig(spinner.add(Node("simworld_rig")), topic_prefix, world)
+    node = spinner.add(
+        create_node(
+            "vibalign_simworld",
+            parameter_overrides={
+                "image_topic": topic_prefix + "/image",
+                "heatmap_topic": topic_prefix + "/heatmap",
+                "energy_topic": topic_prefix + "/energy",
+                "target_topic": topic_prefix + "/probe_target",
+                "reached_topic": topic_prefix + "/probe_pose",
+                "restore_service": topic_prefix + "/restore",
+                "fs": float(world.source.fs),
+                "window": 30,
+                "settle_s": 0.0,
+            },
+        )
+    )
+    client = spinner.add(Node("simworld_client")).create_client(Trigger, topic_prefix + "/restore")
+    rig.start()
+    try:
+        assert client.wait_for_service(timeout_sec=10.0)
+        wait_until(lambda: node.source.frames_seen > 0, what="frames at the node")
+        future = client.call_async(Trigger.Request())
+        wait_until(future.done, timeout=180.0, what="the restore service")
+        resp = future.result()
+    finally:
+        rig.stop()
+    assert resp.success, resp.message
+    assert abs(world.truth()["offset_mm"]) < 1.0, world.truth()
