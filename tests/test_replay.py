@@ -125,3 +125,24 @@ def test_replay_source_without_frames(tmp_path):
     s.save(tmp_path / "nf.h5", keep_frames=False)
     with pytest.raises(InputError, match="holds no frames"):
         ReplayFrameSource(tmp_path / "nf.h5").connect()
+
+
+def test_replay_of_a_simulated_restoration(tmp_path):
+    sim = pytest.importorskip("vibalign.sim")
+    from vibalign.session import H5SessionWriter
+
+    world = sim.SimWorld.create(seed=1, offset_mm=3.0, preset="small")
+    p = tmp_path / "sim.h5"
+    s = restore(
+        world.robot,
+        world.source,
+        world.vibrator,
+        RestoreConfig(settle_s=0.0),
+        sinks=[H5SessionWriter(p, fsync=False)],
+        sleep=lambda _: None,
+        clock=lambda: world.clock,
+    )
+    assert len(s) >= 3
+    r = replay_session(p)
+    assert r.energies_match is True and r.decisions_match is True
+    np.testing.assert_array_equal(r.energies_replayed, s.energies)
