@@ -223,7 +223,7 @@ energies = st.lists(
 @given(
     es=energies,
     axis=st.sampled_from(["translation", "rotation"]),
-    strategy=st.sampled_from(["paper", "refine"]),
+    strategy=st.sampled_from(["paper", "refine", "flank"]),
     normalize=st.booleans(),
     kp=st.floats(0.01, 1e4),
     e_max=st.one_of(st.none(), st.floats(1e-6, 1e6)),
@@ -255,6 +255,7 @@ def test_no_commanded_move_exceeds_limits(
     session = run(world, cfg, keep_frames=False)
     travel = limits.max_travel(axis)
     for a in session.acquisitions:
+        assert abs(a.command_requested) <= cap + 1e-9  # the controller asks for one step
         assert abs(a.command_sent) <= cap + 1e-9
         assert abs(a.position + a.command_sent) <= travel + 1e-9
         assert a.clipped == (abs(a.command_sent - a.command_requested) > 1e-12)

@@ -111,6 +111,7 @@ class CalibrationResult:
             "kp": c.kp,
             "e_max": c.e_max,
             "threshold": c.threshold,
+            "width": c.width,
             "fit": dict(self.fit),
             "repeat_cv": float(np.std(self.repeat_energies) / np.mean(self.repeat_energies))
             if self.repeat_energies.size and np.mean(self.repeat_energies) > 0
@@ -137,7 +138,7 @@ def derive_gains(fit: dict[str, float], repeat_energies, *, axis: Axis) -> dict[
     rep = np.asarray(repeat_energies, dtype=float)
     std = float(np.std(rep, ddof=1)) if rep.size > 1 else 0.0
     threshold = min(max(3.0 * math.sqrt(2.0) * std / e_max, 0.01), 0.2)
-    out = {"e_max": e_max, "threshold": threshold}
+    out = {"e_max": e_max, "threshold": threshold, "width": width}
     if kp is not None and math.isfinite(kp):
         out["kp"] = kp
     return out
@@ -234,5 +235,7 @@ def calibrate(
     fit = fit_attenuation(x, e)
     gains = derive_gains(fit, rep, axis=axis)
     kp = gains.get("kp", base.kp)
-    result_cfg = base.replace(kp=kp, e_max=gains["e_max"], threshold=gains["threshold"])
+    result_cfg = base.replace(
+        kp=kp, e_max=gains["e_max"], threshold=gains["threshold"], width=gains["width"]
+    )
     return CalibrationResult(config=result_cfg, offsets=x, energies=e, repeat_energies=rep, fit=fit)

@@ -14,12 +14,24 @@ from .._types import Axis
 
 __all__ = ["STRATEGIES", "RestoreConfig", "SafetyLimits", "clip_move"]
 
-STRATEGIES = ("paper", "refine")
+STRATEGIES = ("paper", "refine", "flank")
 
 # Per-axis defaults (axis units: mm for translation, deg for rotation).
 _AXIS_DEFAULTS: dict[Axis, dict[str, float]] = {
-    Axis.TRANSLATION: {"probe_step": 1.0, "kp": 4.0, "min_step": 0.1, "max_step": 2.0},
-    Axis.ROTATION: {"probe_step": 2.5, "kp": 10.0, "min_step": 0.25, "max_step": 5.0},
+    Axis.TRANSLATION: {
+        "probe_step": 1.0,
+        "kp": 4.0,
+        "min_step": 0.1,
+        "max_step": 2.0,
+        "flank": 2.0,
+    },
+    Axis.ROTATION: {
+        "probe_step": 2.5,
+        "kp": 10.0,
+        "min_step": 0.25,
+        "max_step": 5.0,
+        "flank": 10.0,
+    },
 }
 
 
@@ -121,11 +133,12 @@ class RestoreConfig:
     ----------
     axis : Axis
         The degree of freedom to restore.
-    strategy : {"refine", "paper"}
+    strategy : {"flank", "refine", "paper"}
         ``"paper"``: Algorithm 1 as published (with the interpretations documented in
         docs/algorithm.md).  ``"refine"``: the same two phases, then, once the peak is
-        bracketed, a parabolic fit of log-energy over the best three positions (beyond
-        the paper).
+        bracketed, a parabolic fit of log-energy around the best position.
+        ``"flank"``: once bracketed, probe both flanks of the peak and take the centre
+        of symmetry (robust to a dip or bumps at the top).  Both beyond the paper.
     probe_step : float
         S, the Phase-1 step used to find the direction.
     kp : float
@@ -155,6 +168,12 @@ class RestoreConfig:
         Wait after each move before acquiring (s).
     min_step, max_step : float
         Bounds on the controller's proportional step.
+    width : float or None
+        Width (sigma) of the attenuation curve, from calibration; ``None``: estimated
+        from the positions visited (strategy "flank").
+    flank : float or None
+        Distance of the two flank probes from the estimated centre (strategy "flank");
+        default 2 mm / 10 deg.
     refine_iterations : int
         Maximum parabolic refinements (strategy "refine").
     max_iterations : int
@@ -169,7 +188,7 @@ class RestoreConfig:
     """
 
     axis: Axis = Axis.TRANSLATION
-    strategy: str = "refine"
+    strategy: str = "flank"
     probe_step: float | None = None
     kp: float | None = None
     threshold: float = 0.03
@@ -184,6 +203,8 @@ class RestoreConfig:
     min_step: float | None = None
     max_step: float | None = None
     refine_iterations: int = 2
+    width: float | None = None
+    flank: float | None = None
     max_iterations: int = 30
     max_wall_s: float = 300.0
     vibration_hz: float = 2.0
@@ -203,9 +224,11 @@ class RestoreConfig:
         if self.strategy not in STRATEGIES:
             raise ConfigError(f"strategy: expected one of {STRATEGIES}, got {self.strategy!r}")
         defaults = _AXIS_DEFAULTS[axis]
-        for name in ("probe_step", "kp", "min_step", "max_step"):
+        for name in ("probe_step", "kp", "min_step", "max_step", "flank"):
             value = getattr(self, name)
             s(self, name, _positive(name, defaults[name] if value is None else value))
+        if self.width is not None:
+            s(self, "width", _positive("width", self.width))
         s(self, "threshold", _positive("threshold", self.threshold))
         frac = _positive("low_energy_fraction", self.low_energy_fraction, allow_zero=True)
         if frac >= 1:
@@ -257,6 +280,11 @@ class RestoreConfig:
             raise ConfigError(
                 f"probe_step: {self.probe_step} {axis.unit} exceeds the safety limit {cap}"
             )
+
+    @property
+    def flank_distance(self) -> float:
+        """Flank probe distance actually used (``flank``, set or defaulted)."""
+        return float(self.flank)
 
     # -- conversions -----------------------------------------------------------------
     def replace(self, **changes: Any) -> RestoreConfig:

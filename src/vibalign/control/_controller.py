@@ -21,6 +21,7 @@ __all__ = [
     "ControllerState",
     "Observation",
     "Phase",
+    "flank_center",
     "initial_state",
     "parabolic_peak",
     "peak_estimate",
@@ -91,6 +92,8 @@ class ControllerState:
     e_max_seen: float = 0.0
     history: tuple[tuple[float, float], ...] = ()
     refinements: int = 0
+    center: float | None = None
+    goal: float | None = None
     status: str | None = None
 
     @property
@@ -196,6 +199,21 @@ def peak_estimate(history, *, e_low: float = 0.0) -> float | None:
 
 
 def _done(state, obs, history, status, move=0.0, note=""):
+    cap = state.config.max_step
+    if abs(move) > cap * (1 + 1e-9):
+        # the final move is longer than one step: go there step by step, then stop
+        goal = obs.position + move
+        new = dataclasses.replace(
+            state,
+            phase=Phase.REFINE,
+            iteration=state.iteration + 1,
+            prev_energy=obs.energy,
+            prev_position=obs.position,
+            e_max_seen=max(state.e_max_seen, obs.energy),
+            history=history,
+            goal=goal,
+        )
+        return new, Command(move=math.copysign(cap, move), note=f"towards {note or status}")
     new = dataclasses.replace(
         state,
         phase=Phase.DONE,
@@ -264,7 +282,15 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
     def last_call(new: ControllerState, cmd: Command):
         if not cmd.done and new.iteration >= cfg.max_iterations:
             return _done(state, obs, history, "max_iterations")
+        if abs(cmd.move) > cfg.max_step:  # never ask for more than one step
+            cmd = dataclasses.replace(cmd, move=math.copysign(cfg.max_step, cmd.move))
         return new, cmd
+
+    if state.goal is not None:  # on the way to the final position
+        remaining = state.goal - p
+        if base.iteration >= cfg.max_iterations and abs(remaining) > cfg.max_step:
+            return _done(state, obs, history, "max_iterations")
+        return _done(dataclasses.replace(state, goal=None), obs, history, "converged", remaining)
 
     if state.phase is Phase.MEASURE_START:
         new = dataclasses.replace(base, phase=Phase.PROBE_STEP, origin=p, direction=1)
@@ -279,10 +305,10 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
         direction = 1 if gain >= 0 else -1
         mag = prop(gain)
         if direction > 0:
-            if cfg.strategy == "refine":
+            if cfg.strategy != "paper":
                 mag = max(mag, cfg.probe_step)
             move, note = mag, "direction found"
-        elif cfg.strategy == "refine":
+        elif cfg.strategy != "paper":
             # go back past the start by S, so that start +- S bracket a peak at the start
             move, note = (state.origin - cfg.probe_step) - p, "reverse"
             move = max(move, -cfg.max_step)
@@ -293,8 +319,10 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
 
     if state.phase is Phase.SEEK:
         converged = abs(gain) < cfg.threshold and e > e_low
-        if cfg.strategy == "refine" and (converged or gain < 0):
+        if cfg.strategy != "paper" and (converged or gain < 0):
             target = peak_estimate(history, e_low=e_low)
+            if target is not None and cfg.strategy == "flank":
+                return last_call(*_flank_step(base, state, obs, history, target, 0))
             if target is not None:
                 move = target - p
                 if abs(move) < cfg.min_step or cfg.refine_iterations == 0:
@@ -330,7 +358,7 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
             if gain < 0:
                 direction, note = -direction, "reverse"
             mag = prop(gain)
-            if cfg.strategy == "refine":
+            if cfg.strategy != "paper":
                 # never creep: steps of at least S until the peak is bracketed
                 mag = min(max(mag, cfg.probe_step), cfg.max_step)
             move = direction * mag
@@ -338,6 +366,8 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
         return last_call(new, Command(move=move, note=note))
 
     # Phase.REFINE
+    if cfg.strategy == "flank":
+        return last_call(*_flank_step(base, state, obs, history, state.center, state.refinements))
     target = peak_estimate(history, e_low=e_low)
     if target is None:
         target = max(history, key=lambda h: h[1])[0]
@@ -348,3 +378,72 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
         return _done(state, obs, history, "converged", move, "to peak")
     new = dataclasses.replace(base, refinements=state.refinements + 1)
     return last_call(new, Command(move=move, note="refine"))
+
+
+def _flank_step(base, state, obs, history, center: float, refinements: int):
+    """Measure both flanks ``center -+ flank``, then move to their centre of symmetry.
+
+    A flank already measured within 30 % of the flank distance of its target is reused,
+    so a refinement that hardly moves the centre costs no new position.
+    """
+    cfg = base.config
+    p = obs.position
+    d = cfg.flank_distance
+    found, missing = [], []
+    for target in (center - d, center + d):
+        near = [h for h in history if abs(h[0] - target) <= 0.3 * d]
+        if near:
+            found.append(min(near, key=lambda h: abs(h[0] - target)))
+        else:
+            missing.append(target)
+    if missing:
+        target = min(missing, key=lambda t: abs(t - p))
+        new = dataclasses.replace(base, phase=Phase.REFINE, center=center, refinements=refinements)
+        return new, Command(move=target - p, note="flank")
+    c = flank_center(found, width=_width(cfg, history))
+    if refinements + 1 >= cfg.refine_iterations or abs(c - center) < cfg.min_step:
+        return _done(state, obs, history, "converged", c - p, "to centre")
+    return _flank_step(base, state, obs, history, c, refinements + 1)
+
+
+def _width(cfg: RestoreConfig, history) -> float:
+    """The attenuation width: calibrated, else a log-parabola over what was seen."""
+    if cfg.width is not None:
+        return cfg.width
+    import numpy as np
+
+    xs, es = _merged(history)
+    if len(xs) >= 3 and min(es) > 0:
+        a = np.polyfit(np.asarray(xs), np.log(np.asarray(es)), 2)[0]
+        if a < 0:
+            return float(math.sqrt(-1.0 / (2.0 * a)))
+    return cfg.flank_distance
+
+
+def flank_center(flanks, *, width: float) -> float:
+    """Centre of a symmetric peak from the energies at two flank positions.
+
+    For a Gaussian ``E = A exp(-(x - c)^2 / (2 w^2))`` the log-ratio of two flank
+    energies is linear in ``c``, so ``c`` follows from the two flanks alone, whatever
+    happens at the top of the peak (a dip when the image plane is inside the needle,
+    speckle bumps).
+
+    Parameters
+    ----------
+    flanks : sequence of two (position, energy) pairs
+        At distinct positions.
+    width : float
+        Attenuation width ``w`` (axis units).
+
+    Returns
+    -------
+    c : float
+        Clipped to the interval between the two flanks.
+    """
+    (x1, e1), (x2, e2) = flanks[0], flanks[1]
+    if x1 == x2:
+        return x1
+    tiny = 1e-300
+    lr = math.log(max(e2, tiny)) - math.log(max(e1, tiny))
+    c = ((x1 * x1 - x2 * x2) - 2.0 * width * width * lr) / (2.0 * (x1 - x2))
+    return min(max(c, min(x1, x2)), max(x1, x2))
