@@ -5,5 +5,6 @@ so ``import vibalign.hardware`` never needs an optional extra.
 """
 
 from .base import Device, FrameSource, ProbeRobot, Vibrator
+from .capture import CaptureFrameSource
 
-__all__ = ["Device", "FrameSource", "ProbeRobot", "Vibrator"]
+__all__ = ["CaptureFrameSource", "Device", "FrameSource", "ProbeRobot", "Vibrator"]
