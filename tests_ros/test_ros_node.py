@@ -222,6 +222,7 @@ def test_restore_service_converges_through_ros(spinner, topic_prefix):
                 "target_topic": topic_prefix + "/probe_target",
                 "reached_topic": topic_prefix + "/probe_pose",
                 "restore_service": topic_prefix + "/restore",
+                "image_reliable": True,  # no frame lost under CI load: a phase jump is noise
                 "fs": 20.0,
                 "window": 20,
                 "settle_s": 0.05,
@@ -326,6 +327,7 @@ def test_connect_ros_devices_drive_restore(spinner, topic_prefix):
                 "energy_topic": topic_prefix + "/energy",
                 "heatmap_topic": topic_prefix + "/heatmap",
                 "window": 20,
+                "image_reliable": True,
             }
         )
         session = restore(robot, source, vib, RestoreConfig(window_frames=20, settle_s=0.05))
@@ -412,6 +414,7 @@ def test_restore_with_the_simulator_behind_ros(spinner, topic_prefix):
                 "reached_topic": topic_prefix + "/probe_pose",
                 "restore_service": topic_prefix + "/restore",
                 "fs": float(world.source.fs),
+                "image_reliable": True,
                 "window": 30,
                 "settle_s": 0.0,
             },
