@@ -259,7 +259,7 @@ def test_flank_strategy_finds_the_centre_despite_a_dip(offset):
     final, status, commands, _ = drive(dipped, offset, cfg)
     assert status == "converged"
     assert abs(final) < 0.1
-    assert commands[-1].note == "to centre"
+    assert commands[-1].done
 
 
 def test_flank_beats_local_refinement_on_a_dipped_peak():

@@ -109,7 +109,9 @@ def register(app: typer.Typer) -> None:
                 help="Sim without --config: calibrate at the needle plane before misaligning.",
             ),
         ] = True,
-        strategy: Annotated[str | None, typer.Option("--strategy", help="refine or paper.")] = None,
+        strategy: Annotated[
+            str | None, typer.Option("--strategy", help="flank, refine or paper.")
+        ] = None,
         robot_host: Annotated[str | None, typer.Option("--robot-host", help="UR: address.")] = None,
         capture: Annotated[str | None, typer.Option("--capture", help="UR: frame grabber.")] = None,
         vibrator: Annotated[
@@ -310,7 +312,9 @@ def register(app: typer.Typer) -> None:
     def bench_paper(
         trials: Annotated[int, typer.Option("--trials", help="Trials per offset and sign.")] = 10,
         workers: Annotated[int, typer.Option("--workers", help="Parallel processes.")] = 2,
-        strategy: Annotated[str, typer.Option("--strategy", help="refine or paper.")] = "refine",
+        strategy: Annotated[
+            str, typer.Option("--strategy", help="flank, refine or paper.")
+        ] = "flank",
         preset: Annotated[str, typer.Option("--preset", help="Simulator preset.")] = "default",
         out: Annotated[Path, typer.Option("--out", help="Result JSON.")] = Path(
             "benchmarks/results/paper.json"

@@ -77,7 +77,7 @@ def trial_specs(trials: int, *, seed: int = 0, preset: str = "default") -> list[
 
 
 def reference_configs(
-    *, preset: str = "default", strategy: str = "refine", seed: int = 99_991
+    *, preset: str = "default", strategy: str = "flank", seed: int = 99_991
 ) -> dict[str, dict[str, Any]]:
     """Calibrate each axis once on a reference world (its own tissue seed).
 
@@ -245,7 +245,7 @@ def run_paper_benchmark(
     *,
     trials: int = 10,
     workers: int = 2,
-    strategy: str = "refine",
+    strategy: str = "flank",
     preset: str = "default",
     seed: int = 0,
     out: str | Path | None = "benchmarks/results/paper.json",

@@ -200,6 +200,8 @@ def peak_estimate(history, *, e_low: float = 0.0) -> float | None:
 
 def _done(state, obs, history, status, move=0.0, note=""):
     cap = state.config.max_step
+    if abs(move) < 0.5 * state.config.min_step:
+        move = 0.0  # not worth a move (and a check window)
     if abs(move) > cap * (1 + 1e-9):
         # the final move is longer than one step: go there step by step, then stop
         goal = obs.position + move
@@ -359,8 +361,10 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
                 direction, note = -direction, "reverse"
             mag = prop(gain)
             if cfg.strategy != "paper":
-                # never creep: steps of at least S until the peak is bracketed
-                mag = min(max(mag, cfg.probe_step), cfg.max_step)
+                # never creep: steps of at least S until the peak is bracketed, growing
+                # by half while the energy keeps rising in the same direction
+                grow = 1.5 * abs(p - float(state.prev_position)) if gain > 0 else 0.0
+                mag = min(max(mag, cfg.probe_step, grow), cfg.max_step)
             move = direction * mag
         new = dataclasses.replace(base, direction=direction)
         return last_call(new, Command(move=move, note=note))

@@ -139,6 +139,7 @@ def run_demo(
     video: bool = True,
     record: bool = True,
     progress_factory: Callable[[str], Callable | None] | None = None,
+    calibrate_first: bool = False,
 ) -> dict[str, Any]:
     """Restore the paper's two showcase misalignments in simulation; write a report.
 
@@ -155,6 +156,9 @@ def run_demo(
     progress_factory : callable, optional
         ``progress_factory(case_name)`` returns a ``progress`` callback for
         :func:`restore` (the CLI's live display).
+    calibrate_first : bool
+        Run :func:`calibrate` at the needle plane before misaligning (slower; the
+        default configuration needs no calibration).
 
     Returns
     -------
@@ -176,7 +180,15 @@ def run_demo(
             if sink is not None:
                 sinks.append(sink)
         progress = progress_factory(name) if progress_factory else None
-        res = run_case(axis, offset, seed=seed, preset=preset, sinks=sinks, progress=progress)
+        res = run_case(
+            axis,
+            offset,
+            seed=seed,
+            preset=preset,
+            sinks=sinks,
+            progress=progress,
+            calibrate_first=calibrate_first,
+        )
         session = res.pop("session")
         files = {
             "trace": plot_restoration(session, path=out / f"{name}_trace.png").name,
@@ -200,7 +212,7 @@ def run_demo(
             "states": session.states,
         }
         cases.append(res)
-    summary = {"preset": preset, "seed": seed, "cases": cases}
+    summary = {"preset": preset, "seed": seed, "calibrated": calibrate_first, "cases": cases}
     (out / "summary.json").write_text(json.dumps(_finite(summary), indent=2), encoding="utf-8")
     (out / "report.md").write_text(_markdown(summary), encoding="utf-8")
     return summary
@@ -221,7 +233,9 @@ def _markdown(summary: dict[str, Any]) -> str:
         "# vibalign demo report (SIMULATION)",
         "",
         f"Simulator preset `{summary['preset']}`, seed {summary['seed']}. Each case: "
-        "calibrate at the needle plane, misalign, restore using only the vibration energy.",
+        "misalign the probe from the needle plane, then restore it using only the vibration "
+        "energy (the simulator's ground truth is used for the errors below, never by the "
+        "controller).",
         "",
         "| case | initial error | final error | positions | frames | needle CNR before -> after"
         " | status |",

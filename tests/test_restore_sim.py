@@ -1,0 +1,40 @@
+"""Closed loop on the simulator (small preset): restore() with only the energies."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vibalign.control import RestoreConfig
+from vibalign.control._report import run_case
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("offset", "seed"), [(3.0, 0), (-3.0, 1)])
+def test_sim_restores_a_3_mm_translation(offset, seed):
+    res = run_case("translation", offset, seed=seed, preset="small", calibrate_first=False)
+    assert res["initial_error"] == pytest.approx(offset)
+    assert res["status"] == "converged", res["message"]
+    assert abs(res["final_error"]) < 1.0
+    assert res["cnr_before"] < 3.0 < res["cnr_after"]  # invisible before, visible after
+    session = res["session"]
+    # the records' ground truth moves with the measured probe position
+    truth = np.array([a.truth["offset_mm"] for a in session.acquisitions])
+    np.testing.assert_allclose(truth, offset + session.positions, atol=1e-6)
+    assert np.all(np.abs(session.commands[:, 1]) <= 2.0 + 1e-9)
+
+
+@pytest.mark.slow
+def test_sim_rotation_run_is_bounded_and_leaves_the_needle_visible():
+    # The simulator's rotation landscape is broad and rough (E changes by a few % over
+    # +-12.5 deg, less than its speckle-scale bumps on the small preset), so the 1 deg
+    # target is not met here; see docs/results.md.  What must hold: a clear end, every
+    # move within the limits, and the needle visible at the end.
+    cfg = RestoreConfig(axis="rotation")
+    res = run_case("rotation", 12.5, seed=0, preset="small", config=cfg, calibrate_first=False)
+    session = res["session"]
+    assert res["status"] in {"converged", "travel_limit"}
+    assert np.all(np.abs(session.commands[:, 1]) <= 5.0 + 1e-9)
+    assert np.all(np.abs(session.positions) <= 20.0 + 1e-9)
+    assert res["cnr_after"] > 3.0
+    assert abs(res["final_error"]) < 12.5
