@@ -123,6 +123,13 @@ class ElevationBeam:
         )
         return np.where(ay <= self.extent_mm, w, 0).astype(np.complex64)
 
+    def with_slope(self, y_mm: np.ndarray, z_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Weights and their elevation derivative ``dw/dy`` (per mm) at the points."""
+        h = 0.5 * self._dy
+        w = self(y_mm, z_mm)
+        slope = (self(y_mm + h, z_mm) - self(y_mm - h, z_mm)) / np.float32(2 * h)
+        return w, slope.astype(np.complex64)
+
     def fwhm_mm(self, z_mm: float) -> float:
         """Full width at half maximum (two-way amplitude) at depth ``z_mm``."""
         yy = np.linspace(0, self.extent_mm, 2001)

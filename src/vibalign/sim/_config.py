@@ -123,7 +123,7 @@ class SceneConfig(_Base):
     needle_diffuse_db: float = -40.0
     vibration_waveform: str = "sine"
     squareness: float = 3.0
-    coupling: float = 0.5
+    coupling: float = 0.6
     decay_power: float = 1.0
     cutoff_mm: float | None = None
     tip_decay_mm: float = 2.0
@@ -486,12 +486,14 @@ class RobotConfig(_Base):
 
 
 # Presets: field overrides per group.  "small" keeps the physics (density, PSF, beam,
-# needle) and shrinks the field of view around the needle so closed-loop tests are cheap.
+# needle, shear field) and shrinks the field of view to 20 x 16 mm around the needle so
+# closed-loop tests are cheap; its shallower needle (30 deg) spans the narrower image
+# laterally, so rotations still sweep it out of the plane.
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "default": {"scene": {}, "imaging": {}, "nuisance": {}, "robot": {}},
     "small": {
-        "scene": {},
-        "imaging": {"shape": (96, 96), "width_mm": 16.0, "depth_range_mm": (22.0, 38.0)},
+        "scene": {"insertion_angle_deg": 30.0},
+        "imaging": {"shape": (96, 96), "width_mm": 20.0, "depth_range_mm": (22.0, 38.0)},
         "nuisance": {},
         "robot": {},
     },

@@ -20,6 +20,7 @@ __all__ = [
     "make_needle",
     "needle_reflectors",
     "reflector_positions",
+    "shear_basis",
     "shear_rotate",
 ]
 
@@ -209,6 +210,40 @@ def reflector_positions(
     return pts, amp
 
 
+def shear_basis(
+    xyz: np.ndarray,
+    needle: Needle,
+    *,
+    coupling: float,
+    decay_power: float,
+    cutoff_mm: float | None,
+    tip_decay_mm: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-point quantities of the shear field that do not depend on the motor angle.
+
+    Returns
+    -------
+    gain : (N,) ndarray
+        Turn of each point per radian of shaft turn, ``kappa*(a/r)**(p+1)`` (times the
+        cut-offs).
+    rho : (N, 3) ndarray
+        Radial vector from the shaft axis to the point.
+    tang : (N, 3) ndarray
+        ``direction x rho`` (azimuthal, ``|tang| = r``).
+    """
+    a = needle.radius
+    rel = xyz - needle.tip[None, :]
+    s = rel @ needle.direction  # > 0 beyond the tip
+    rho = rel - s[:, None] * needle.direction[None, :]
+    r = np.maximum(np.sqrt(np.sum(rho**2, axis=1)), a)
+    gain = coupling * (a / r) ** (decay_power + 1.0)
+    if cutoff_mm is not None:
+        gain = gain * np.exp(-(r - a) / cutoff_mm)
+    gain = np.where(s > 0, gain * np.exp(-np.maximum(s, 0.0) / tip_decay_mm), gain)
+    tang = np.cross(needle.direction[None, :], rho)
+    return gain, rho, tang
+
+
 def shear_rotate(
     xyz: np.ndarray,
     needle: Needle,
@@ -236,17 +271,14 @@ def shear_rotate(
     -------
     moved : (N, 3) or (K, N, 3) ndarray
     """
-    a = needle.radius
-    rel = xyz - needle.tip[None, :]
-    s = rel @ needle.direction  # > 0 beyond the tip
-    rho = rel - s[:, None] * needle.direction[None, :]
-    r = np.sqrt(np.sum(rho**2, axis=1))
-    r = np.maximum(r, a)
-    gain = coupling * (a / r) ** (decay_power + 1.0)
-    if cutoff_mm is not None:
-        gain = gain * np.exp(-(r - a) / cutoff_mm)
-    gain = np.where(s > 0, gain * np.exp(-np.maximum(s, 0.0) / tip_decay_mm), gain)
-    tang = np.cross(needle.direction[None, :], rho)  # |tang| = r
+    gain, rho, tang = shear_basis(
+        xyz,
+        needle,
+        coupling=coupling,
+        decay_power=decay_power,
+        cutoff_mm=cutoff_mm,
+        tip_decay_mm=tip_decay_mm,
+    )
     phis = np.atleast_1d(np.asarray(phi_rad, float))
     beta = phis[:, None] * gain[None, :]
     moved = (

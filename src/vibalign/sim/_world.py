@@ -29,7 +29,7 @@ from ._imaging import (
     psf_transfer,
     splat_iq,
 )
-from ._scene import Tissue, make_needle, needle_reflectors, reflector_positions, shear_rotate
+from ._scene import Tissue, make_needle, needle_reflectors, reflector_positions, shear_basis
 
 __all__ = ["SimWorld"]
 
@@ -223,13 +223,22 @@ class SimWorld:
         needle: bool = True,
         padded: bool = False,
         phi_ref: float = 1.0,
+        exact: bool = False,
     ) -> np.ndarray:
-        """Complex IQ images ``(K, H, W)`` at motor angles ``phis`` (rad) for one pose."""
+        """Complex IQ images ``(K, H, W)`` at motor angles ``phis`` (rad) for one pose.
+
+        Per pose, the scatterers near the image slab are selected and everything that
+        does not depend on the motor angle is computed once (shear basis, beam weight and
+        its elevation slope, carrier phase); per angle only the displacement, the change
+        of carrier phase and the first-order change of the beam weight are applied
+        (``exact=True`` looks the beam up again instead), then all angles are splatted
+        and convolved with the PSF in one batched FFT.
+        """
         im, sc = self.imaging, self.scene
         h, w = im.shape
         hp, wp = self._padded
         dz, dx = self._px
-        z0, _z1 = im.depth_range_mm
+        z0 = im.depth_range_mm[0]
         mz, mx = self._mz, self._mx
         ext = im.elevation_extent_mm
         x_lo = -0.5 * im.width_mm - (mx + 1) * dx
@@ -239,14 +248,14 @@ class SimWorld:
         k2 = 2.0 * im.k0_per_mm
         needle_p = self.needle.in_frame(rotation, position)
         grids = np.zeros((len(phis), hp, wp), np.complex64)
+        col0 = 0.5 * im.width_mm / dx - 0.5 + mx
+        row0 = -z0 / dz + mz
 
-        def add(grid, q, amp):
-            vals = (
-                amp * self._beam(q[:, 1], q[:, 2]) * np.exp(-1j * k2 * q[:, 2]).astype(np.complex64)
-            )
-            rows = (q[:, 2] - z0) / dz + mz
-            cols = (q[:, 0] + 0.5 * im.width_mm) / dx - 0.5 + mx
-            grid += splat_iq(rows, cols, vals, (hp, wp))
+        def carrier(zv):
+            return np.exp(-1j * (k2 * zv)).astype(np.complex64)
+
+        def splat(grid, q, vals):
+            grid += splat_iq(q[:, 2] / dz + row0, q[:, 0] / dx + col0, vals, (hp, wp))
 
         if tissue:
             corners = np.array(
@@ -265,26 +274,44 @@ class SimWorld:
             )
             q = q[keep]
             amp = pts[keep, 3]
+            gain, rho, tang = shear_basis(
+                q,
+                needle_p,
+                coupling=sc.coupling,
+                decay_power=sc.decay_power,
+                cutoff_mm=sc.cutoff_mm,
+                tip_decay_mm=sc.tip_decay_mm,
+            )
             # no scatterers inside the steel shaft
             rel = q - needle_p.tip
             s_ax = rel @ needle_p.direction
-            r = np.linalg.norm(rel - s_ax[:, None] * needle_p.direction, axis=1)
-            inside = (r < needle_p.radius) & (s_ax <= 0)
-            q = q[~inside]
-            amp = amp[~inside]
+            inside = (np.sum(rho**2, axis=1) < needle_p.radius**2) & (s_ax <= 0)
+            out = ~inside
+            q, amp, gain = q[out], amp[out], gain[out].astype(np.float32)
+            rho = rho[out].astype(np.float32)
+            tang = tang[out].astype(np.float32)
+            w0, wy = self._beam.with_slope(q[:, 1], q[:, 2])
+            base = (amp * carrier(q[:, 2])).astype(np.complex64)
+            b0, b1 = base * w0, base * wy
+            qf = q.astype(np.float32)
             for k, phi in enumerate(phis):
-                moved = shear_rotate(
-                    q,
-                    needle_p,
-                    float(phi),
-                    coupling=sc.coupling,
-                    decay_power=sc.decay_power,
-                    cutoff_mm=sc.cutoff_mm,
-                    tip_decay_mm=sc.tip_decay_mm,
-                )
-                add(grids[k], moved, amp)
+                beta = np.float32(phi) * gain
+                cb = (np.cos(beta) - 1.0)[:, None]
+                sb = np.sin(beta)[:, None]
+                disp = cb * rho + sb * tang
+                moved = qf + disp
+                if exact:
+                    vals = base * self._beam(moved[:, 1], moved[:, 2])
+                else:
+                    vals = b0 + b1 * disp[:, 1]
+                if phi != 0.0:
+                    vals = vals * carrier(disp[:, 2])
+                splat(grids[k], moved, vals)
         if needle:
+            static = not sc.needle_echo_rotates and not self.nuisance.wobble_mm
             for k, phi in enumerate(phis):
+                if static and k > 0:
+                    break
                 wob = self.nuisance.wobble_mm * float(phi) / max(phi_ref, 1e-12)
                 pw, ramp = reflector_positions(
                     self._refl,
@@ -296,8 +323,16 @@ class SimWorld:
                     diffuse_db=sc.needle_diffuse_db,
                 )
                 q = (pw - position) @ rotation
-                keep = np.abs(q[:, 1]) <= ext
-                add(grids[k], q[keep], (self._needle_gain * ramp[keep]).astype(np.float32))
+                keep = (np.abs(q[:, 1]) <= ext) & (np.abs(ramp) > 1e-6)
+                q = q[keep]
+                vals = (self._needle_gain * ramp[keep]) * self._beam(q[:, 1], q[:, 2])
+                vals = vals * carrier(q[:, 2])
+                if static:
+                    one = np.zeros((hp, wp), np.complex64)
+                    splat(one, q, vals)
+                    grids += one[None]
+                else:
+                    splat(grids[k], q, vals)
         spec = scipy.fft.fft2(grids, axes=(1, 2), workers=-1)
         spec *= self._H[None]
         iq = scipy.fft.ifft2(spec, axes=(1, 2), workers=-1).astype(np.complex64)
@@ -476,15 +511,48 @@ class SimWorld:
         h, w = im.shape
         return np.ascontiguousarray(out[:, self._mz : self._mz + h, self._mx : self._mx + w])
 
+    _POOL = 8  # noise fields kept per world (electronic and frame-grabber)
+
+    def _noise_pools(self) -> tuple[np.ndarray, np.ndarray]:
+        """Unit-variance white noise fields, drawn once per world from its seed."""
+        pools = getattr(self, "_pools", None)
+        if pools is None:
+            rng = np.random.default_rng([self.seed, 0x9015E])
+            h, w = self.imaging.shape
+            shape = (self._POOL, h, w)
+            elec = (
+                rng.standard_normal(shape, dtype=np.float32)
+                + 1j * rng.standard_normal(shape, dtype=np.float32)
+            ).astype(np.complex64) / np.float32(math.sqrt(2.0))
+            grab = rng.standard_normal(shape, dtype=np.float32)
+            pools = self._pools = (elec, grab)
+        return pools
+
+    def _noise(self, pool: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+        """``n`` noise frames: pool fields at random circular shifts.
+
+        The fields are white, so a shifted field is uncorrelated, pixel by pixel, with the
+        unshifted one: each frame gets fresh noise at the cost of a copy.
+        """
+        p, h, w = pool.shape
+        pick = rng.integers(0, p, n)
+        sy = rng.integers(0, h, n)
+        sx = rng.integers(0, w, n)
+        out = np.empty((n, h, w), pool.dtype)
+        for i in range(n):
+            out[i] = np.roll(pool[pick[i]], (sy[i], sx[i]), axis=(0, 1))
+        return out
+
     def _to_grey(self, iq: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         im = self.imaging
-        sig = self._speckle_rms * 10 ** (im.noise_db / 20.0) / math.sqrt(2.0)
-        noise = rng.standard_normal((*iq.shape, 2), dtype=np.float32)
-        iq = iq + (sig * noise[..., 0] + 1j * sig * noise[..., 1]).astype(np.complex64)
+        elec, grab = self._noise_pools()
+        n = iq.shape[0]
+        sig = np.float32(self._speckle_rms * 10 ** (im.noise_db / 20.0))
+        iq = iq + sig * self._noise(elec, n, rng)
         ref = self._speckle_rms * 10 ** (im.gain_db / 20.0)
         g = log_compress(iq, reference=ref, dynamic_range_db=im.dynamic_range_db)
         if im.grabber_noise:
-            g += im.grabber_noise * rng.standard_normal(g.shape, dtype=np.float32)
+            g += np.float32(im.grabber_noise) * self._noise(grab, n, rng)
         return np.clip(np.rint(g), 0, 255).astype(np.uint8)
 
     # ------------------------------------------------------------------ ground truth

@@ -1,0 +1,320 @@
+"""Unit tests of the simulator: configuration, beam, maths helpers, devices, determinism."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from vibalign import (
+    ConfigError,
+    DeviceError,
+    FrameTimeoutError,
+    InputError,
+    ProbeMove,
+    RobotFaultError,
+    VibratorFaultError,
+)
+from vibalign.hardware import FrameSource, ProbeRobot, Vibrator
+from vibalign.sim import (
+    ElevationBeam,
+    ImagingConfig,
+    NuisanceConfig,
+    SceneConfig,
+    SimWorld,
+    elevation_profile,
+)
+from vibalign.sim._imaging import (
+    barycentric_weights,
+    chebyshev_nodes,
+    fourier_shift,
+    nodes_needed,
+)
+from vibalign.sim._scene import Needle, shear_rotate
+
+
+@pytest.fixture(scope="module")
+def world():
+    return SimWorld.create(seed=0, preset="small")
+
+
+# ---------------------------------------------------------------- configuration
+@pytest.mark.parametrize(
+    ("cls", "kwargs", "field"),
+    [
+        (SceneConfig, {"coupling": 1.5}, "coupling"),
+        (SceneConfig, {"insertion_angle_deg": 90.0}, "insertion_angle_deg"),
+        (SceneConfig, {"scatterer_density_per_mm3": float("nan")}, "scatterer_density"),
+        (SceneConfig, {"vibration_waveform": "triangle"}, "vibration_waveform"),
+        (ImagingConfig, {"shape": (8, 8)}, "shape"),
+        (ImagingConfig, {"depth_range_mm": (40.0, 20.0)}, "depth_range_mm"),
+        (ImagingConfig, {"fs": 0.0}, "fs"),
+        (ImagingConfig, {"shape": (32, 32)}, "too coarse"),
+        (NuisanceConfig, {"breathing_amplitude_mm": 5.0}, "breathing_amplitude_mm"),
+    ],
+)
+def test_config_rejects_bad_values_naming_the_field(cls, kwargs, field):
+    with pytest.raises(ConfigError, match=field) as info:
+        cls(**kwargs)
+    assert "\n" not in str(info.value)
+
+
+def test_create_rejects_unknown_setting_and_preset():
+    with pytest.raises(ConfigError, match="unknown simulator setting 'colour'"):
+        SimWorld.create(preset="small", colour=3)
+    with pytest.raises(ConfigError, match="preset"):
+        SimWorld.create(preset="huge")
+    with pytest.raises(ConfigError, match="seed"):
+        SimWorld.create(preset="small", seed=-1)
+
+
+def test_configs_are_frozen():
+    cfg = SceneConfig()
+    with pytest.raises(AttributeError):
+        cfg.coupling = 0.1  # type: ignore[misc]
+    assert cfg.replace(coupling=0.3).coupling == 0.3
+    assert cfg.to_dict()["needle_gauge_mm"] == pytest.approx(1.27)
+
+
+# ---------------------------------------------------------------- elevation beam
+def test_elevation_beam_width_and_side_lobes_at_30mm():
+    beam = ElevationBeam((20.0, 40.0), extent_mm=5.0)
+    fwhm = beam.fwhm_mm(30.0)
+    assert 1.4 <= fwhm <= 2.0
+    y = np.linspace(3.0, 4.0, 51)
+    a = np.abs(beam(y, np.full_like(y, 30.0))) / np.abs(beam(np.zeros(1), np.full(1, 30.0)))
+    level = 20 * np.log10(a)
+    assert -40.0 <= level.max() <= -27.0
+    # a Gaussian main lobe of the same FWHM would be below -100 dB at 3.5 mm: tails exist
+    sigma = fwhm / 2.355
+    gauss_db = 20 * np.log10(math.exp(-0.5 * (3.5 / sigma) ** 2))
+    assert gauss_db < -100.0
+    assert level[25] > -45.0
+
+
+def test_elevation_profile_is_even_and_normalised():
+    y = np.array([0.0, 0.7, 1.4])
+    w_pos = elevation_profile(y, 25.0)
+    w_neg = elevation_profile(-y, 25.0)
+    np.testing.assert_allclose(w_pos, w_neg)
+    assert abs(w_pos[0]) == pytest.approx(1.0)
+    assert np.all(np.diff(np.abs(w_pos)) < 0)
+
+
+# ---------------------------------------------------------------- maths helpers
+def test_barycentric_weights_reproduce_polynomials():
+    n = 9
+    x = chebyshev_nodes(n)
+    u = np.linspace(-1, 1, 37)
+    coef = barycentric_weights(u, n)
+    np.testing.assert_allclose(coef.sum(axis=1), 1.0, atol=1e-12)
+    f = lambda v: 3 * v**8 - v**5 + 0.5 * v - 2  # noqa: E731
+    np.testing.assert_allclose(coef @ f(x), f(u), atol=1e-10)
+    # exactly at a node: the weight is one-hot
+    np.testing.assert_allclose(barycentric_weights(x[3:4], n)[0], np.eye(n)[3])
+
+
+@pytest.mark.parametrize("swing", [0.5, 3.0, 6.0])
+def test_nodes_needed_meets_the_tolerance(swing):
+    n = nodes_needed(swing, tol=1e-3)
+    x = chebyshev_nodes(n)
+    u = np.linspace(-1, 1, 201)
+    approx = barycentric_weights(u, n) @ np.exp(1j * swing * x)
+    assert np.max(np.abs(approx - np.exp(1j * swing * u))) < 1e-3
+    assert nodes_needed(6.0) > nodes_needed(3.0)
+
+
+def test_fourier_shift_integer_shift_is_a_roll_with_carrier_phase():
+    rng = np.random.default_rng(1)
+    iq = (rng.standard_normal((1, 16, 20)) + 1j * rng.standard_normal((1, 16, 20))).astype(
+        np.complex64
+    )
+    out = fourier_shift(iq, np.array([[2.0, -3.0]]), 0.7)
+    expect = np.roll(iq, (2, -3), axis=(1, 2)) * np.exp(-1j * 0.7 * 2.0)
+    np.testing.assert_allclose(out, expect, atol=1e-5)
+
+
+def test_shear_field_magnitude_direction_and_out_of_plane_motion():
+    a = 0.635
+    needle = Needle(np.array([0.0, 0.0, 30.0]), np.array([1.0, 0.0, 0.0]), a, 90.0)
+    # points in the needle plane (y = 0) above and below the shaft, on its hub side
+    pts = np.array([[-5.0, 0.0, 30.0 - 2.0], [-5.0, 0.0, 30.0 + 4.0]])
+    phi = math.radians(10.0)
+    moved = shear_rotate(
+        pts, needle, phi, coupling=0.5, decay_power=1.0, cutoff_mm=None, tip_decay_mm=2.0
+    )
+    disp = moved - pts
+    r = np.array([2.0, 4.0])
+    np.testing.assert_allclose(np.linalg.norm(disp, axis=1), 0.5 * phi * a * (a / r), rtol=1e-3)
+    # in the needle plane the motion is out of that plane (elevation)
+    assert np.all(np.abs(disp[:, 1]) > 50 * np.abs(disp[:, [0, 2]]).max())
+    # beyond the tip it decays
+    far = shear_rotate(
+        np.array([[6.0, 0.0, 28.0]]),
+        needle,
+        phi,
+        coupling=0.5,
+        decay_power=1.0,
+        cutoff_mm=None,
+        tip_decay_mm=2.0,
+    )
+    assert np.linalg.norm(far - [6.0, 0.0, 28.0]) < 0.1 * np.linalg.norm(disp[0])
+
+
+def test_node_interpolation_matches_direct_render(world):
+    nodes, phi_max = world.nodes()
+    pose = world.pose
+    phis = np.array([0.37 * phi_max, -0.81 * phi_max])
+    direct = world._render(pose.rotation, pose.position_mm, phis)
+    coef = barycentric_weights(phis / phi_max, nodes.shape[0]).astype(np.complex64)
+    interp = (coef @ nodes.reshape(nodes.shape[0], -1)).reshape(direct.shape)
+    err = np.linalg.norm(interp - direct) / np.linalg.norm(direct)
+    assert err < 2e-3
+
+
+# ---------------------------------------------------------------- devices
+def test_devices_implement_the_protocols(world):
+    assert isinstance(world.robot, ProbeRobot)
+    assert isinstance(world.source, FrameSource)
+    assert isinstance(world.vibrator, Vibrator)
+    assert world.vibrator.running
+    assert world.vibrator.frequency_hz == 2.0
+    assert world.vibrator.amplitude_deg == 10.0
+    assert world.source.frame_shape == (96, 96)
+    assert world.source.fs == 30.0
+
+
+def test_acquire_shapes_timestamps_and_clock():
+    w = SimWorld.create(seed=3, preset="small")
+    t0 = w.clock
+    batch = w.source.acquire(12)
+    assert batch.frames.shape == (12, 96, 96)
+    assert batch.frames.dtype == np.uint8
+    np.testing.assert_allclose(batch.timestamps, t0 + np.arange(12) / 30.0)
+    assert w.clock == pytest.approx(t0 + 12 / 30.0)
+    assert "truth" not in batch.meta and "offset_mm" not in batch.meta
+    with pytest.raises(InputError, match="n_frames"):
+        w.source.acquire(0)
+    with pytest.raises(InputError, match="n_frames"):
+        w.source.acquire(2.5)  # type: ignore[arg-type]
+
+
+def test_translation_and_rotation_moves_change_the_truth():
+    w = SimWorld.create(seed=0, preset="small", offset_mm=2.0)
+    assert w.truth()["offset_mm"] == pytest.approx(2.0)
+    made = w.robot.move(ProbeMove.along("translation", -1.5))
+    assert made.amount("translation") == pytest.approx(-1.5)
+    assert w.truth()["offset_mm"] == pytest.approx(0.5)
+    w.misalign(rotation_deg=5.0)
+    assert w.truth() == pytest.approx({"offset_mm": 0.0, "rotation_deg": 5.0})
+    w.robot.move(ProbeMove.along("rotation", -2.0))
+    assert w.truth()["rotation_deg"] == pytest.approx(3.0)
+    assert w.truth()["offset_mm"] == pytest.approx(0.0, abs=1e-9)  # pivot stays put
+    t = w.clock
+    w.robot.move(ProbeMove.along("translation", 1.0))
+    assert w.clock > t  # moves take simulated time
+
+
+def test_robot_clips_long_moves_and_workspace():
+    w = SimWorld.create(seed=0, preset="small", max_step_mm=2.0, workspace_mm=3.0)
+    made = w.robot.move(ProbeMove.along("translation", 5.0))
+    assert made.amount("translation") == pytest.approx(2.0)
+    made = w.robot.move(ProbeMove.along("translation", 2.0))
+    assert made.amount("translation") == pytest.approx(1.0, abs=1e-6)
+    assert w.truth()["offset_mm"] == pytest.approx(3.0, abs=1e-6)
+    with pytest.raises(InputError, match="workspace"):
+        w.misalign(offset_mm=10.0)
+
+
+def test_fault_injection_is_one_shot():
+    w = SimWorld.create(seed=0, preset="small")
+    before = w.truth()
+    w.robot.inject_fault("protective stop")
+    with pytest.raises(RobotFaultError, match="protective stop"):
+        w.robot.move(ProbeMove.along("translation", 1.0))
+    assert w.truth() == before and w.robot.stops == 1
+    w.robot.move(ProbeMove.along("translation", 1.0))
+    w.source.inject_timeout()
+    with pytest.raises(FrameTimeoutError):
+        w.source.acquire(5)
+    assert len(w.source.acquire(5)) == 5
+    w.vibrator.inject_fault()
+    with pytest.raises(VibratorFaultError):
+        w.vibrator.start()
+    assert not w.vibrator.running
+
+
+def test_closed_devices_refuse_and_reconnect():
+    w = SimWorld.create(seed=0, preset="small")
+    with w.robot as r:
+        assert r.is_connected
+    assert not w.robot.is_connected
+    with pytest.raises(DeviceError, match="connect"):
+        w.robot.move(ProbeMove.along("translation", 1.0))
+    w.robot.connect()
+    w.robot.move(ProbeMove.along("translation", 1.0))
+
+
+def test_vibrator_validates_settings(world):
+    with pytest.raises(InputError, match="frequency_hz"):
+        world.vibrator.start(frequency_hz=-1.0)
+    with pytest.raises(InputError, match="amplitude_deg"):
+        world.vibrator.start(amplitude_deg=90.0)
+
+
+# ---------------------------------------------------------------- determinism, nuisances
+def test_same_seed_same_frames_different_seed_different():
+    a = SimWorld.create(seed=5, preset="small", offset_mm=1.0)
+    b = SimWorld.create(seed=5, preset="small", offset_mm=1.0)
+    c = SimWorld.create(seed=6, preset="small", offset_mm=1.0)
+    fa, fb, fc = (w.source.acquire(8).frames for w in (a, b, c))
+    np.testing.assert_array_equal(fa, fb)
+    assert np.mean(fa != fc) > 0.5
+    # the next acquisition at the same pose has new noise, reproducibly
+    ga, gb = a.source.acquire(8).frames, b.source.acquire(8).frames
+    np.testing.assert_array_equal(ga, gb)
+    assert np.any(ga != fa)
+    assert a.needle_cnr() == b.needle_cnr()
+
+
+def test_dropped_and_duplicated_frames():
+    w = SimWorld.create(
+        seed=1, preset="small", drop_probability=0.2, duplicate_probability=0.2, n_nodes=3
+    )
+    batch = w.source.acquire(40)
+    dt = np.diff(batch.timestamps)
+    assert batch.meta["dropped"] > 0 and batch.meta["duplicated"] > 0
+    assert np.sum(dt > 1.5 / 30.0) > 0
+    same = [np.array_equal(batch.frames[i], batch.frames[i - 1]) for i in range(1, 40)]
+    assert sum(same) == batch.meta["duplicated"]
+
+
+def test_breathing_and_drift_nuisances():
+    still = SimWorld.create(seed=2, preset="small", vibrating=False, grabber_noise=0.0)
+    breathe = SimWorld.create(
+        seed=2,
+        preset="small",
+        vibrating=False,
+        grabber_noise=0.0,
+        breathing_amplitude_mm=0.3,
+        breathing_hz=0.25,
+    )
+    f0 = still.source.acquire(30).frames.astype(float)
+    f1 = breathe.source.acquire(30).frames.astype(float)
+    assert np.std(f1, axis=0).mean() > 2 * np.std(f0, axis=0).mean()
+    drift = SimWorld.create(seed=2, preset="small", drift_mm_per_s=0.1)
+    drift.source.acquire(30)  # 1 s
+    assert drift.truth()["offset_mm"] == pytest.approx(-0.1, abs=1e-9)
+
+
+def test_vibration_settings_follow_the_vibrator():
+    w = SimWorld.create(seed=0, preset="small", n_nodes=5)
+    w.vibrator.stop()
+    assert not np.any(w.motor_angle(np.linspace(0, 1, 5)))
+    w.vibrator.start(frequency_hz=3.0, amplitude_deg=5.0)
+    t = np.linspace(0, 1, 301)
+    phi = w.motor_angle(t)
+    assert np.max(np.abs(phi)) == pytest.approx(math.radians(5.0), rel=1e-3)
+    spec = np.abs(np.fft.rfft(phi[:-1]))
+    assert np.argmax(spec) == 3
