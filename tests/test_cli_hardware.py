@@ -96,7 +96,7 @@ def test_vibrator_serve_process_with_remote_client(pty_pair):
             assert rv.running and rv.status()["values"]["rpm"] == 321.0
         assert not rv.is_connected
     finally:
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(signal.SIGTERM)  # as systemd stops the service on the Pi
         proc.communicate(timeout=20)
     assert proc.returncode == 0
     assert resp.commands[-1] == (V.COMM_SET_CURRENT, 0.0)

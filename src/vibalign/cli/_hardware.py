@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import signal
 import sys
+import threading
 import time
 from typing import Annotated
 
@@ -23,6 +26,23 @@ def _vector(text: str, name: str) -> tuple[float, float, float]:
     if len(v) != 3:
         raise fail(f"{name}: expected three numbers like 0,0,12.5")
     return v  # type: ignore[return-value]
+
+
+@contextlib.contextmanager
+def _terminate_like_ctrl_c():
+    """SIGTERM (systemd stop, kill) ends the command like Ctrl-C: the motor is released."""
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 def _vesc(serial_port: str, mode: str, centre: float, rate: float):
@@ -99,7 +119,7 @@ def register(app: typer.Typer) -> None:
             vib = RemoteVibrator(host, int(port))
         else:
             vib = _vesc(serial_port, mode, centre, rate)
-        with vib:
+        with _terminate_like_ctrl_c(), vib:
             vib.start(frequency_hz=freq, amplitude_deg=amplitude)
             print(f"vibrating at {freq:g} Hz, +-{amplitude:g} deg; Ctrl-C stops", file=sys.stderr)
             t0 = time.monotonic()
@@ -146,16 +166,17 @@ def register(app: typer.Typer) -> None:
             warn(f"listening on {bind}: anyone on that network can drive the needle motor")
         srv = VibratorServer(_vesc(serial_port, mode, centre, rate), bind=bind, port=port,
                              watchdog_s=watchdog)  # fmt: skip
-        srv.start()
-        host, p = srv.address
-        print(
-            f"vibrator server on {host}:{p} (watchdog {watchdog:g} s); Ctrl-C stops",
-            file=sys.stderr,
-        )
-        try:
-            srv.serve_forever()
-        finally:
-            srv.vibrator.close()
+        with _terminate_like_ctrl_c():
+            srv.start()
+            host, p = srv.address
+            print(
+                f"vibrator server on {host}:{p} (watchdog {watchdog:g} s); Ctrl-C stops",
+                file=sys.stderr,
+            )
+            try:
+                srv.serve_forever()
+            finally:
+                srv.vibrator.close()
 
     ur_app = typer.Typer(help="Check a UR arm (read its pose, make one bounded move).")
     app.add_typer(ur_app, name="ur")
