@@ -13,6 +13,7 @@ one matrix product ``(2K, T) @ (T, H*W)`` (cosine and sine rows), in float64.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Sequence
 
@@ -220,8 +221,36 @@ def dft_matrix(bins: np.ndarray, t: int, *, dtype=np.float64) -> np.ndarray:
     return np.concatenate([np.cos(phase), np.sin(phase)]).astype(dtype, copy=False)
 
 
+_BLAS_CONTROLLER = None
+
+
+def _one_blas_thread():
+    """Context limiting BLAS to one thread (via threadpoolctl, when installed).
+
+    The products here are small (2K rows, a cache-sized chunk of pixels) and memory-bound;
+    measured on the shared 2-core machine, OpenBLAS's worker threads made them up to 30x
+    slower under load and never faster (benchmarks/bench_energy.py).
+    """
+    global _BLAS_CONTROLLER
+    if _BLAS_CONTROLLER is None:
+        try:
+            from threadpoolctl import ThreadpoolController
+
+            _BLAS_CONTROLLER = ThreadpoolController()
+        except ImportError:  # optional: without it BLAS keeps its own threading
+            _BLAS_CONTROLLER = False
+    if _BLAS_CONTROLLER is False:
+        return contextlib.nullcontext()
+    return _BLAS_CONTROLLER.limit(limits=1, user_api="blas")
+
+
 def _project(x2d: np.ndarray, mat: np.ndarray) -> np.ndarray:
     """``mat @ x2d`` in float64 for any input dtype, chunked over pixels when converting."""
+    with _one_blas_thread():
+        return _project_chunks(x2d, mat)
+
+
+def _project_chunks(x2d: np.ndarray, mat: np.ndarray) -> np.ndarray:
     if x2d.dtype == np.float64:
         return mat @ x2d
     n_pix = x2d.shape[1]

@@ -214,7 +214,9 @@ class StreamingEnergy:
             return float(self._heat.mean())
         total = 0.0
         for i, wk in enumerate(self._weights):
-            total += wk * (np.dot(self._re[i], self._re[i]) + np.dot(self._im[i], self._im[i]))
+            re, im = self._re[i], self._im[i]
+            # einsum, not BLAS dot: no worker threads (slow on a loaded machine)
+            total += wk * (np.einsum("i,i->", re, re) + np.einsum("i,i->", im, im))
         return float(total / (self.window * self._re.shape[1]))
 
     def __repr__(self) -> str:
