@@ -8,7 +8,6 @@ import re
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -56,8 +55,7 @@ def test_vibrate_bench_over_serial(pty_pair):
     assert "running" in r.stderr and "rpm=321" in r.stderr
     pos = resp.of(V.COMM_SET_POS)
     assert pos and all(171.99 <= p <= 188.01 for p in pos)
-    time.sleep(0.1)
-    assert resp.commands[-1] == (V.COMM_SET_CURRENT, 0.0)
+    assert resp.last() == (V.COMM_SET_CURRENT, 0.0)
 
 
 @pytest.mark.parametrize(
@@ -99,7 +97,7 @@ def test_vibrator_serve_process_with_remote_client(pty_pair):
         proc.send_signal(signal.SIGTERM)  # as systemd stops the service on the Pi
         proc.communicate(timeout=20)
     assert proc.returncode == 0
-    assert resp.commands[-1] == (V.COMM_SET_CURRENT, 0.0)
+    assert resp.last() == (V.COMM_SET_CURRENT, 0.0)
     assert all(174.99 <= p <= 185.01 for p in resp.of(V.COMM_SET_POS))
 
 

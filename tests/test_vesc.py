@@ -157,6 +157,20 @@ class VescResponder:
             time.sleep(0.01)
         raise AssertionError(f"fewer than {n} commands {cmd} arrived: {len(self.of(cmd))}")
 
+    def last(self, quiet_s=0.15, timeout=5.0):
+        """The last command, once nothing more has arrived for ``quiet_s``."""
+        deadline = time.monotonic() + timeout
+        n = -1
+        while time.monotonic() < deadline:
+            with self.lock:
+                m = len(self.commands)
+            if m == n:
+                break
+            n = m
+            time.sleep(quiet_s)
+        with self.lock:
+            return self.commands[-1]
+
     def close(self):
         self._stop.set()
         self.thread.join(2)
@@ -204,10 +218,11 @@ def test_position_waveform_over_real_serial(pty_vesc):
         st = vib.state()
         assert st["values"]["rpm"] == 321.0 and st["fault"] is None
     assert all(169.99 <= p <= 190.01 for p in pos)
-    # 20 set-points per period: the extremes come within 1.3 % of the amplitude
-    assert max(pos) > 189.8 and min(pos) < 170.2
+    # 20 set-points per period (spaced 18 deg of phase): the extremes reach the amplitude
+    # to within cos(18 deg) = 95 %, even when a loaded machine skips a tick
+    assert max(pos) > 189.5 and min(pos) < 170.5
     # the last thing the VESC heard: release the motor
-    assert resp.commands[-1] == (V.COMM_SET_CURRENT, 0.0)
+    assert resp.last() == (V.COMM_SET_CURRENT, 0.0)
 
 
 def test_current_mode_peak_is_clipped(pty_vesc):
@@ -220,7 +235,7 @@ def test_current_mode_peak_is_clipped(pty_vesc):
     assert max(abs(c) for c in cur) <= 2.0
     assert max(cur) > 1.9 and min(cur) < -1.9
     assert not resp.of(V.COMM_GET_VALUES)
-    assert resp.commands[-1] == (V.COMM_SET_CURRENT, 0.0)
+    assert resp.last() == (V.COMM_SET_CURRENT, 0.0)
     assert not vib.is_connected
 
 
@@ -236,8 +251,7 @@ def test_firmware_fault_stops_motor(pty_vesc):
     assert "FAULT_CODE_ABS_OVER_CURRENT" in vib.fault
     with pytest.raises(VibratorFaultError, match="ABS_OVER_CURRENT"):
         vib.check()
-    time.sleep(0.1)
-    assert resp.commands[-1] == (V.COMM_SET_CURRENT, 0.0)
+    assert resp.last() == (V.COMM_SET_CURRENT, 0.0)
     vib.close()
 
 
@@ -260,8 +274,7 @@ def test_exit_hook_stops_live_vibrators(pty_vesc):
     resp.wait_for(V.COMM_SET_POS, 5)
     V._stop_all_at_exit()
     assert not vib.running and not vib.is_connected
-    time.sleep(0.1)
-    assert resp.commands[-1] == (V.COMM_SET_CURRENT, 0.0)
+    assert resp.last() == (V.COMM_SET_CURRENT, 0.0)
 
 
 def test_bad_arguments_and_missing_port():
