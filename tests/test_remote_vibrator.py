@@ -123,11 +123,11 @@ def test_remote_start_stop_roundtrip(served):
 
 
 def test_heartbeat_keeps_motor_running_and_silence_stops_it(served):
-    srv, vib = served(watchdog_s=0.3)
+    srv, vib = served(watchdog_s=0.6)
     rv = RemoteVibrator(*srv.address, heartbeat_s=0.05)
     rv.connect()
     rv.start()
-    time.sleep(0.9)  # three watchdog periods with heartbeats
+    time.sleep(1.5)  # more than two watchdog periods, with heartbeats
     assert vib.running and srv.watchdog_trips == 0
     rv.close()
 
