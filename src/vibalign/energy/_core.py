@@ -44,8 +44,9 @@ _EDGE_RTOL = 1e-9
 _MATMUL_BINS_PER_LOG2T = 6.0
 
 # Elements (T * pixels) per chunk when converting non-float64 input to float64: about
-# 2 MB of float64, which stays in cache (4096 pixels at T = 60).
-_CHUNK_ELEMENTS = 4096 * 60
+# 4 MB of float64 (8192 pixels at T = 60), the fastest of 512..8192 pixels measured on the
+# shared 2-core machine (uint8 and float32 input, 480 x 640 x 60).
+_CHUNK_ELEMENTS = 8192 * 60
 
 
 def validate_band(band, *, fs: float | None = None) -> tuple[float, float]:
