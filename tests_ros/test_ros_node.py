@@ -269,6 +269,10 @@ def test_restore_without_robot_bridge_fails_cleanly(spinner, topic_prefix):
     wait_until(future.done, timeout=30.0, what="the restore service")
     resp = future.result()
     assert not resp.success and "no probe pose" in resp.message
+    from vibalign.hardware import FrameSource, ProbeRobot, Vibrator
+
+    assert isinstance(node.robot, ProbeRobot) and isinstance(node.source, FrameSource)
+    assert isinstance(node.vibrator, Vibrator) and node.source.frame_shape == (0, 0)
 
 
 # -- the command line starts the node ---------------------------------------------------

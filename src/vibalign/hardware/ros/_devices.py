@@ -225,9 +225,8 @@ class RosFrameSource(FrameSource):
 
     @property
     def frame_shape(self) -> tuple[int, int]:
-        if self._shape is None:
-            raise DeviceError("no image received yet")
-        return self._shape
+        """``(H, W)`` of the last image received; ``(0, 0)`` before the first."""
+        return self._shape if self._shape is not None else (0, 0)
 
     def acquire(self, n_frames: int) -> FrameBatch:
         n = int(n_frames)
