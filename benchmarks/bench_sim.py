@@ -1,0 +1,114 @@
+"""Speed of the simulator: frames per second and the time of one 60-frame acquisition.
+
+For each preset: the world's creation, a cold acquisition (new pose: scatterer selection,
+shear field and the Chebyshev-node images are computed), and warm acquisitions at the
+same pose (node interpolation, noise, log compression, 8-bit).  Wall-clock and process
+CPU times are both reported; the machine's load average is recorded because the CPU may
+be shared.  Writes ``benchmarks/results/sim.json``.
+
+    .venv/bin/python benchmarks/bench_sim.py [--reps 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from vibalign import ProbeMove
+from vibalign.sim import SimWorld
+
+RESULTS = Path(__file__).with_name("results")
+
+
+def _timed(fn):
+    w0, c0 = time.perf_counter(), time.process_time()
+    out = fn()
+    return out, time.perf_counter() - w0, time.process_time() - c0
+
+
+def bench(preset: str, reps: int, frames: int = 60) -> dict:
+    world, t_create, _ = _timed(lambda: SimWorld.create(seed=0, preset=preset))
+    world.misalign(offset_mm=1.0)
+    _, cold_wall, cold_cpu = _timed(lambda: world.source.acquire(frames))
+    walls, cpus = [], []
+    for _ in range(reps):
+        _, w, c = _timed(lambda: world.source.acquire(frames))
+        walls.append(w)
+        cpus.append(c)
+    # a closed-loop-like pattern: a small move, then one acquisition (cold every time)
+    moves = []
+    for k in range(min(reps, 5)):
+        world.robot.move(ProbeMove.along("translation", 0.25 if k % 2 else -0.25))
+        moves.append(_timed(lambda: world.source.acquire(frames))[1])
+    h, w = world.imaging.shape
+    warm = float(np.median(walls))
+    return {
+        "preset": preset,
+        "shape": [h, w],
+        "field_of_view_mm": [
+            world.imaging.depth_range_mm[1] - world.imaging.depth_range_mm[0],
+            world.imaging.width_mm,
+        ],
+        "nodes": int(world.nodes()[0].shape[0]),
+        "create_s": t_create,
+        "acquisition_cold_s": cold_wall,
+        "acquisition_cold_cpu_s": cold_cpu,
+        "acquisition_warm_s": warm,
+        "acquisition_warm_cpu_s": float(np.median(cpus)),
+        "fps_warm": frames / warm,
+        "fps_warm_cpu": frames / float(np.median(cpus)),
+        "acquisition_after_move_s": float(np.median(moves)),
+        "frames": frames,
+        "reps": reps,
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--reps", type=int, default=10)
+    args = ap.parse_args(argv)
+    load_before = os.getloadavg()
+    rows = [bench(p, args.reps) for p in ("default", "small")]
+    load_after = os.getloadavg()
+    print(
+        f"{'preset':>8} {'shape':>9} {'fps warm':>9} {'fps cpu':>8} {'60 warm s':>10} "
+        f"{'60 cold s':>10} {'60 after move s':>16}"
+    )
+    for r in rows:
+        print(
+            f"{r['preset']:>8} {r['shape'][0]:>4}x{r['shape'][1]:<4} {r['fps_warm']:9.0f} "
+            f"{r['fps_warm_cpu']:8.0f} {r['acquisition_warm_s']:10.3f} "
+            f"{r['acquisition_cold_s']:10.3f} {r['acquisition_after_move_s']:16.3f}"
+        )
+    print(f"load average before/after: {load_before[0]:.2f} / {load_after[0]:.2f}")
+    req = rows[0]["fps_warm"]
+    print(f"default 256x256: {req:.0f} fps (required >= 100, goal >= 300)")
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    out = RESULTS / "sim.json"
+    out.write_text(
+        json.dumps(
+            {
+                "results": rows,
+                "load_average_before": load_before,
+                "load_average_after": load_after,
+                "cpu_count": os.cpu_count(),
+                "machine": platform.machine(),
+                "python": platform.python_version(),
+                "numpy": np.__version__,
+            },
+            indent=2,
+        )
+        + "\n"
+    )
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
