@@ -6,5 +6,20 @@ so ``import vibalign.hardware`` never needs an optional extra.
 
 from .base import Device, FrameSource, ProbeRobot, Vibrator
 from .capture import CaptureFrameSource
+from .remote import RemoteVibrator, VibratorServer, serve_vibrator
+from .ur import URProbeRobot, connect_ur
+from .vesc import VescVibrator
 
-__all__ = ["CaptureFrameSource", "Device", "FrameSource", "ProbeRobot", "Vibrator"]
+__all__ = [
+    "CaptureFrameSource",
+    "Device",
+    "FrameSource",
+    "ProbeRobot",
+    "RemoteVibrator",
+    "URProbeRobot",
+    "VescVibrator",
+    "Vibrator",
+    "VibratorServer",
+    "connect_ur",
+    "serve_vibrator",
+]
