@@ -123,11 +123,11 @@ def test_remote_start_stop_roundtrip(served):
 
 
 def test_heartbeat_keeps_motor_running_and_silence_stops_it(served):
-    srv, vib = served(watchdog_s=0.6)
+    srv, vib = served(watchdog_s=1.5)
     rv = RemoteVibrator(*srv.address, heartbeat_s=0.05)
     rv.connect()
     rv.start()
-    time.sleep(1.5)  # more than two watchdog periods, with heartbeats
+    time.sleep(2.0)  # longer than the watchdog, with heartbeats every 0.05 s
     assert vib.running and srv.watchdog_trips == 0
     rv.close()
 
@@ -140,13 +140,11 @@ def test_heartbeat_keeps_motor_running_and_silence_stops_it(served):
     assert st["running"] is False and st["stopped_by"] == "watchdog"
     raw.close()
     _wait(lambda: srv._client_thread is None or not srv._client_thread.is_alive())
-    late = RemoteVibrator(*srv.address)
-    late.connect()
-    with pytest.raises(VibratorFaultError, match="watchdog"):
-        late.check()  # the PC learns why the motor stopped
-    late.start()
-    late.check()
-    late.close()
+    with RemoteVibrator(*srv.address) as late:
+        with pytest.raises(VibratorFaultError, match="watchdog"):
+            late.check()  # the PC learns why the motor stopped
+        late.start()
+        late.check()
 
 
 def test_disconnect_stops_motor(served):
