@@ -279,7 +279,7 @@ class ImagingConfig(_Base):
     drop_probability: float = 0.0
     duplicate_probability: float = 0.0
     n_nodes: int | None = None
-    cache_poses: int = 16
+    cache_poses: int = 8
 
     def __post_init__(self) -> None:
         c = "ImagingConfig."

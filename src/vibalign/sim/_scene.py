@@ -91,7 +91,7 @@ class Tissue:
         Tiles kept in memory.
     """
 
-    def __init__(self, scene: SceneConfig, seed: int, *, max_tiles: int = 6000):
+    def __init__(self, scene: SceneConfig, seed: int, *, max_tiles: int = 2000):
         self.scene = scene
         self.seed = int(seed)
         self.max_tiles = max_tiles

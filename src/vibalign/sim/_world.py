@@ -252,7 +252,11 @@ class SimWorld:
         row0 = -z0 / dz + mz
 
         def carrier(zv):
-            return np.exp(-1j * (k2 * zv)).astype(np.complex64)
+            ph = k2 * zv  # float64 for the absolute depth, float32 for displacements
+            out = np.empty(ph.shape, np.complex64)
+            out.real = np.cos(ph)
+            out.imag = -np.sin(ph)
+            return out
 
         def splat(grid, q, vals):
             grid += splat_iq(q[:, 2] / dz + row0, q[:, 0] / dx + col0, vals, (hp, wp))
