@@ -291,3 +291,26 @@ def test_bad_arguments_and_missing_port():
         V.VescVibrator("/nonexistent/ttyVESC").connect()
     vib.stop()  # safe when never connected
     vib.close()
+
+
+def test_serial_link_loss_stops_with_a_fault():
+    master, slave = os.openpty()
+    resp = VescResponder(master)
+    vib = V.VescVibrator(os.ttyname(slave), query_hz=0)
+    try:
+        vib.connect()
+        vib.start()
+        resp.wait_for(V.COMM_SET_POS, 5)
+        resp.close()
+        os.close(master)  # the USB cable comes out
+        deadline = time.monotonic() + 10
+        while vib.running and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert not vib.running
+        assert "serial link failed" in vib.fault
+        with pytest.raises(VibratorFaultError, match="serial link failed"):
+            vib.check()
+    finally:
+        vib.close()  # the release cannot reach the VESC now; closing still works
+        os.close(slave)
+    assert not vib.is_connected
