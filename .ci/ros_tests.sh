@@ -10,7 +10,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 VENV=.venv-ros
-ROS_PKGS=("ros-rclpy[fastrtps]" ros-sensor-msgs ros-std-msgs ros-geometry-msgs ros-std-srvs)
+ROS_PKGS=("ros-rclpy[fastrtps]>=9.1,<10" "ros-sensor-msgs>=5.5,<6" "ros-std-msgs>=5.5,<6" "ros-geometry-msgs>=5.5,<6" "ros-std-srvs>=5.5,<6")
 STAMP="$VENV/.vibalign-ros-stamp"
 WANT="$(printf '%s\n' "${ROS_PKGS[@]}" | sha1sum | cut -c1-12)-$(sha1sum pyproject.toml | cut -c1-12)"
 
