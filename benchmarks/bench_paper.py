@@ -19,6 +19,7 @@ def main() -> None:
     ap.add_argument("--strategy", default="flank")
     ap.add_argument("--preset", default="default")
     ap.add_argument("--out", default="benchmarks/results/paper.json")
+    ap.add_argument("--axis", action="append", choices=["translation", "rotation"])
     args = ap.parse_args()
     result = run_paper_benchmark(
         trials=args.trials,
@@ -26,7 +27,8 @@ def main() -> None:
         strategy=args.strategy,
         preset=args.preset,
         out=args.out,
-        log=print,
+        log=lambda m: print(m, flush=True),
+        axes=tuple(args.axis or ("translation", "rotation")),
     )
     print(format_table(result))
     print(f"results: {args.out}  ({result['wall_s']:.0f} s)")

@@ -320,6 +320,9 @@ def register(app: typer.Typer) -> None:
             "benchmarks/results/paper.json"
         ),
         json_out: Annotated[bool, typer.Option("--json", help="Print the summary JSON.")] = False,
+        axis: Annotated[
+            list[str] | None, typer.Option("--axis", help="Only this axis (repeatable).")
+        ] = None,
     ) -> None:
         """The paper's protocol (1-3 mm, 2.5-12.5°, both signs) in simulation."""
         from ..control._benchmark import format_table, run_paper_benchmark
@@ -331,6 +334,7 @@ def register(app: typer.Typer) -> None:
             preset=preset,
             out=out,
             log=None if json_out else (lambda m: print(m, file=sys.stderr)),
+            axes=tuple(axis) if axis else ("translation", "rotation"),
         )
         if json_out:
             echo_json(result["summary"])

@@ -44,7 +44,9 @@ PAPER_FIGURES = {
 CNR_VISIBLE = 3.0
 
 
-def trial_specs(trials: int, *, seed: int = 0, preset: str = "default") -> list[dict[str, Any]]:
+def trial_specs(
+    trials: int, *, seed: int = 0, preset: str = "default", axes=("translation", "rotation")
+) -> list[dict[str, Any]]:
     """Every trial of the protocol: axis, signed offset, seed and simulator overrides.
 
     Insertion angle (35-65 deg) and tip depth (27-33 mm) are drawn per trial from
@@ -56,6 +58,8 @@ def trial_specs(trials: int, *, seed: int = 0, preset: str = "default") -> list[
     specs = []
     k = 0
     for axis, offsets in ((Axis.TRANSLATION, TRANSLATIONS_MM), (Axis.ROTATION, ROTATIONS_DEG)):
+        if axis.value not in axes:
+            continue
         for off in offsets:
             for sign in (1.0, -1.0):
                 for _ in range(trials):
@@ -77,7 +81,11 @@ def trial_specs(trials: int, *, seed: int = 0, preset: str = "default") -> list[
 
 
 def reference_configs(
-    *, preset: str = "default", strategy: str = "flank", seed: int = 99_991
+    *,
+    preset: str = "default",
+    strategy: str = "flank",
+    seed: int = 99_991,
+    axes=("translation", "rotation"),
 ) -> dict[str, dict[str, Any]]:
     """Calibrate each axis once on a reference world (its own tissue seed).
 
@@ -90,6 +98,8 @@ def reference_configs(
 
     out = {}
     for axis in Axis:
+        if axis.value not in axes:
+            continue
         w = sim_world(seed=seed, preset=preset)
         cal = calibrate(w.robot, w.source, w.vibrator, axis=axis, config=RestoreConfig(axis=axis))
         cfg = cal.config.replace(e_max=None, strategy=strategy)
@@ -113,9 +123,10 @@ def run_trial(spec: dict[str, Any], config: dict[str, Any]) -> dict[str, Any]:
         keep_frames=False,
         overrides=spec["overrides"],
     )
-    res.pop("session")
+    session = res.pop("session")
     res.pop("config")
     res.pop("calibration")
+    key = "offset_mm" if spec["axis"] == "translation" else "rotation_deg"
     return {
         **{k: spec[k] for k in ("id", "axis", "offset", "seed", "overrides")},
         "final_error": res["final_error"],
@@ -128,6 +139,12 @@ def run_trial(spec: dict[str, Any], config: dict[str, Any]) -> dict[str, Any]:
         "visible": bool(res["cnr_after"] > CNR_VISIBLE),
         "sim_s": res["sim_s"],
         "wall_s": time.perf_counter() - t0,
+        "trace": {
+            "positions": [float(v) for v in session.positions],
+            "energies": [float(v) for v in session.energies],
+            "truth": [float(a.truth[key]) if a.truth else None for a in session.acquisitions],
+            "states": session.states,
+        },
     }
 
 
@@ -181,12 +198,12 @@ def format_table(result: dict[str, Any]) -> str:
         unit = PAPER_FIGURES[axis]["unit"]
         lines.append(f"{axis} (SIMULATION, strategy {result['strategy']})")
         lines.append(
-            f"  {'offset':>7} {'mean':>7} {'std':>6} {'worst':>6} {'positions':>9} "
+            f"  {'offset':>9} {'mean':>6} {'std':>6} {'worst':>6} {'positions':>9} "
             f"{'frames':>7} {'sim s':>6} {'wall s':>6} {'visible':>7}"
         )
         for mag, s in per.items():
             lines.append(
-                f"  {mag:>5} {unit:<3}{s['mean']:>5.3f} {s['std']:>6.3f} {s['worst']:>6.3f} "
+                f"  {mag:>5} {unit:<4}{s['mean']:>6.3f} {s['std']:>6.3f} {s['worst']:>6.3f} "
                 f"{s['positions_mean']:>9.1f} {s['frames_mean']:>7.0f} {s['sim_s_mean']:>6.1f} "
                 f"{s['wall_s_mean']:>6.1f} {100 * s['visible_fraction']:>6.0f}%"
             )
@@ -250,6 +267,7 @@ def run_paper_benchmark(
     seed: int = 0,
     out: str | Path | None = "benchmarks/results/paper.json",
     log: Callable[[str], None] | None = None,
+    axes=("translation", "rotation"),
 ) -> dict[str, Any]:
     """Run the protocol; write ``out`` (JSON) and a box plot next to it.
 
@@ -262,8 +280,9 @@ def run_paper_benchmark(
     if workers < 1:
         raise InputError("workers: need at least 1")
     t0 = time.perf_counter()
-    configs = reference_configs(preset=preset, strategy=strategy)
-    specs = trial_specs(trials, seed=seed, preset=preset)
+    axes = tuple(Axis(a).value for a in axes)
+    configs = reference_configs(preset=preset, strategy=strategy, axes=axes)
+    specs = trial_specs(trials, seed=seed, preset=preset, axes=axes)
     if log:
         log(f"benchmark paper: {len(specs)} restorations on {workers} worker(s)")
     results: list[dict[str, Any]] = []

@@ -252,8 +252,10 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
     direction.  Phase 2 moves by ``Kp * |dE|`` (clipped to ``[min_step, max_step]``)
     with ``dE`` the difference between the current and the previous position, reversing
     when the energy fell; it stops when ``|dE| < T`` and ``E > E_low`` and keeps moving
-    (by at least S) below the low-energy filter.  ``strategy="refine"`` adds a
-    parabolic refinement once the peak is bracketed.
+    (by at least S) below the low-energy filter.  ``strategy="refine"`` takes steps of at
+    least S until the peak is bracketed, then refines with a log-parabola;
+    ``strategy="flank"`` (the default) probes both flanks of the bracketed peak and goes
+    to their centre of symmetry (see docs/algorithm.md).
     """
     cfg = state.config
     if state.phase is Phase.DONE:
@@ -392,7 +394,9 @@ def _flank_step(base, state, obs, history, center: float, refinements: int):
     """
     cfg = base.config
     p = obs.position
-    d = cfg.flank_distance
+    travel = cfg.limits.max_travel(cfg.axis)
+    # symmetric flanks, closer in when one would lie beyond the travel limit
+    d = max(min(cfg.flank_distance, travel - center, center + travel), cfg.min_step)
     found, missing = [], []
     for target in (center - d, center + d):
         near = [h for h in history if abs(h[0] - target) <= 0.3 * d]

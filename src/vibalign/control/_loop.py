@@ -221,7 +221,7 @@ def restore(
                 state=state.phase.value,
                 timestamp=float(clock()),
                 truth=dict(truth()) if truth is not None else None,
-                extra={"noise_floor": floor, "fs": float(batch.fs)},
+                extra={"noise_floor": floor, "fs": float(batch.fs), "n_frames": len(batch)},
             )
             if final_check:
                 record(acq, None)

@@ -93,7 +93,7 @@ def run_case(
         "cnr_before": cnr_before,
         "cnr_after": float(sim.needle_cnr()),
         "positions": len(session),
-        "frames": session.frames_used,
+        "frames": int(sum(a.extra.get("n_frames", 0) for a in session.acquisitions)),
         "status": session.status,
         "message": session.message,
         "sim_s": float(sim.clock) - sim_t0,

@@ -152,9 +152,12 @@ def open_world(
         factory = getattr(ros, "connect_ros", None)
         if factory is None:
             raise ConfigError("vibalign.hardware.ros has no connect_ros(); update vibalign")
-        devices = factory()
+        devices = factory()  # (robot, source, vibrator, node)
         robot, source, vib = devices[:3]
         closers = [d.close for d in (robot, source, vib) if hasattr(d, "close")]
+        node = devices[3] if len(devices) > 3 else None
+        if node is not None and hasattr(node, "destroy_node"):
+            closers.insert(0, node.destroy_node)
         return World(robot, source, vib, kind="ros", _closers=closers)
     raise ConfigError(f"--world: expected sim, ur or ros, got {kind!r}")
 
