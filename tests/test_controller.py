@@ -18,6 +18,7 @@ from vibalign.control import (
     SafetyLimits,
     clip_move,
     flank_center,
+    global_peak,
     initial_state,
     parabolic_peak,
     peak_estimate,
@@ -262,12 +263,20 @@ def test_flank_strategy_finds_the_centre_despite_a_dip(offset):
     assert commands[-1].done
 
 
-def test_flank_beats_local_refinement_on_a_dipped_peak():
+def test_flank_strategy_is_accurate_over_offsets_on_a_dipped_peak():
     offsets = [-3.0, -2.5, -2.0, -1.5, 1.5, 2.0, 2.5, 3.0]
-    flank = [drive(dipped, o, RestoreConfig(strategy="flank", e_max=1.0, width=1.5))[0]
-             for o in offsets]  # fmt: skip
-    local = [drive(dipped, o, RestoreConfig(e_max=1.0, strategy="refine"))[0] for o in offsets]
-    assert np.mean(np.abs(flank)) < 0.5 * np.mean(np.abs(local))
+    cfg = RestoreConfig(strategy="flank", e_max=1.0, width=1.5)
+    finals = np.array([drive(dipped, o, cfg)[0] for o in offsets])
+    assert np.all(np.abs(finals) < 0.25)
+    assert np.mean(np.abs(finals)) < 0.1
+
+
+def test_global_peak_averages_bumps():
+    rng = np.random.default_rng(3)
+    xs = np.linspace(-4, 4, 11)
+    hist = [(x, GAUSS(x - 0.3) * (1 + 0.03 * rng.standard_normal())) for x in xs]
+    assert global_peak(hist) == pytest.approx(0.3, abs=0.15)
+    assert global_peak([(0.0, 1.0), (1.0, 0.5)]) is None
 
 
 def test_flank_strategy_without_calibrated_width():

@@ -22,6 +22,7 @@ __all__ = [
     "Observation",
     "Phase",
     "flank_center",
+    "global_peak",
     "initial_state",
     "parabolic_peak",
     "peak_estimate",
@@ -156,18 +157,49 @@ def _merged(history):
     return xs, [sum(pts[x]) / len(pts[x]) for x in xs]
 
 
-def _bracket(history, e_low: float):
-    """The best visited position and its neighbours, when it is a strict local max."""
+def _bracket(history, e_low: float, margin: float = 0.0):
+    """The best visited position and its neighbours, when a peak is bracketed.
+
+    Bracketed: somewhere on each side of the best position a visited energy is lower by
+    more than ``margin`` (so two equal energies within noise do not make a peak, and a
+    flat top is bracketed by its falling edges).
+    """
     xs, es = _merged(history)
     if len(xs) < 3:
         return None
     i = max(range(len(xs)), key=es.__getitem__)
     if i == 0 or i == len(xs) - 1 or es[i] <= e_low:
         return None
+    if min(es[:i]) >= es[i] - margin or min(es[i + 1 :]) >= es[i] - margin:
+        return None
     return xs[i - 1 : i + 2], es[i - 1 : i + 2]
 
 
-def peak_estimate(history, *, e_low: float = 0.0) -> float | None:
+def global_peak(history, *, fraction: float = 0.5) -> float | None:
+    """Vertex of a least-squares parabola in log-energy over every visited position
+    whose energy is at least ``fraction`` of the best (None when it is not concave or
+    its vertex lies outside those positions).  Averages speckle-scale bumps of the
+    energy landscape over all the points the run has measured."""
+    import numpy as np
+
+    xs, es = _merged(history)
+    x = np.asarray(xs, float)
+    e = np.asarray(es, float)
+    if e.size == 0 or e.max() <= 0:
+        return None
+    keep = e >= fraction * e.max()
+    if keep.sum() < 3 or np.ptp(x[keep]) == 0:
+        return None
+    a, b, _ = np.polyfit(x[keep], np.log(e[keep]), 2)
+    if not a < 0:
+        return None
+    v = float(-b / (2 * a))
+    if not (x[keep].min() <= v <= x[keep].max()):
+        return None
+    return v
+
+
+def peak_estimate(history, *, e_low: float = 0.0, margin: float = 0.0) -> float | None:
     """Estimated peak position from visited ``(position, energy)`` pairs.
 
     A least-squares parabola in log-energy through the best position, its two
@@ -177,7 +209,7 @@ def peak_estimate(history, *, e_low: float = 0.0) -> float | None:
     bracketed by lower energies or is below ``e_low``.
     """
     xs, es = _merged(history)
-    if _bracket(history, e_low) is None:
+    if _bracket(history, e_low, margin) is None:
         return None
     i = max(range(len(xs)), key=es.__getitem__)
     idx = [i - 1, i, i + 1]
@@ -279,6 +311,7 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
     )
     e_ref = cfg.e_max if cfg.e_max is not None else e_max_seen
     e_low = cfg.low_energy_fraction * e_ref
+    margin = cfg.threshold * e_ref if cfg.normalize else cfg.threshold
 
     def prop(diff: float) -> float:
         return min(max(cfg.kp * abs(diff), cfg.min_step), cfg.max_step)
@@ -324,7 +357,7 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
     if state.phase is Phase.SEEK:
         converged = abs(gain) < cfg.threshold and e > e_low
         if cfg.strategy != "paper" and (converged or gain < 0):
-            target = peak_estimate(history, e_low=e_low)
+            target = peak_estimate(history, e_low=e_low, margin=margin)
             if target is not None and cfg.strategy == "flank":
                 return last_call(*_flank_step(base, state, obs, history, target, 0))
             if target is not None:
@@ -408,7 +441,9 @@ def _flank_step(base, state, obs, history, center: float, refinements: int):
         target = min(missing, key=lambda t: abs(t - p))
         new = dataclasses.replace(base, phase=Phase.REFINE, center=center, refinements=refinements)
         return new, Command(move=target - p, note="flank")
-    c = flank_center(found, width=_width(cfg, history))
+    c = global_peak(history)
+    if c is None or not (min(found)[0] <= c <= max(found)[0]):
+        c = flank_center(found, width=_width(cfg, history))
     if refinements + 1 >= cfg.refine_iterations or abs(c - center) < cfg.min_step:
         return _done(state, obs, history, "converged", c - p, "to centre")
     return _flank_step(base, state, obs, history, c, refinements + 1)
