@@ -16,7 +16,10 @@ E_avg of each offset is normalised by its value at d = 0.  The study quoted in i
 found PyMUST 1, .62, .30, .16 vs the convolution model 1, .59, .32, .16.
 
 PyMUST is slow (about 9 ms per scatterer per transmit on one core here): the scene is a
-few mm around the needle and each distinct motor angle is one SIMUS call.  Needs
+few mm around the needle and each distinct motor angle is one SIMUS call; the PyMUST
+images are cached in ``benchmarks/results/pymust_cache_*.npz``.  The curves are also
+given without the needle echo (tissue only), which separates the elevation-beam and
+shear-field physics from differences in the in-plane PSF around the bright needle.  Needs
 ``pip install "vibalign[physics]"``.  Writes ``benchmarks/results/pymust.json``.
 
     .venv/bin/python benchmarks/validate_pymust.py [--seeds 1] [--phases 6]
@@ -48,7 +51,11 @@ VIB_HZ = 2.0
 PHI0_DEG = 10.0
 
 
-def make_world(seed: int, density: float = DENSITY) -> SimWorld:
+def make_world(seed: int, density: float = DENSITY, *, matched: bool = True) -> SimWorld:
+    """The small validation scene.  ``matched`` gives vibalign the elevation beam of the
+    transducer PyMUST simulates (6.7 MHz, 60 % bandwidth, no attenuation down-shift)
+    instead of its default effective 5.5 MHz beam."""
+    beam = {"elevation_f_mhz": 6.7, "elevation_bandwidth": 0.6} if matched else {}
     h = round((DEPTH_MM[1] - DEPTH_MM[0]) / PIXEL_MM) + 1
     w = round(WIDTH_MM / PIXEL_MM)
     return SimWorld.create(
@@ -63,6 +70,7 @@ def make_world(seed: int, density: float = DENSITY) -> SimWorld:
         elevation_extent_mm=ELEV_MM,
         n_nodes=3,
         vibrating=False,
+        **beam,
     )
 
 
@@ -185,33 +193,53 @@ def wall_mask(world: SimWorld, offset_mm: float) -> np.ndarray:
     return (np.abs(perp - world.needle.radius) <= 0.3) & (along <= 0)
 
 
-def run(seed: int, offsets, phases: int, log, density: float = DENSITY) -> dict:
-    world = make_world(seed, density)
+def _pymust_images(world, pm, off, phi_u, seed, density, log):
+    """PyMUST tissue images per distinct angle and the needle image (cached on disk)."""
+    cache = RESULTS / f"pymust_cache_s{seed}_d{off:g}_n{len(phi_u)}_rho{density:g}.npz"
+    if cache.exists():
+        with np.load(cache) as z:
+            return list(z["tissue"]), z["needle"]
+    pos = np.array([0.0, float(off), 0.0])
+    xyz, amp = scene_points(world, float(off))
+    t0 = time.time()
+    tis = []
+    for phi in phi_u:
+        q = moved_points(world, xyz, float(phi)) - pos
+        tis.append(pm.image(q, amp))
+    npts, namp = needle_points(world, float(off))
+    ndl = pm.image(npts - pos, namp) if len(npts) else np.zeros_like(tis[0])
+    log(
+        f"seed {seed} d={off:g} mm: {len(xyz)} scatterers, {len(phi_u)} angles, "
+        f"PyMUST {time.time() - t0:.0f} s"
+    )
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    np.savez(cache, tissue=np.stack(tis), needle=ndl)
+    return tis, ndl
+
+
+def run(
+    seed: int, offsets, phases: int, log, density: float = DENSITY, matched: bool = True
+) -> dict:
+    """Energy per offset for both simulators, with and without the needle echo."""
+    world = make_world(seed, density, matched=matched)
     pm = Pymust(world)
     k = np.arange(phases)
     phi_k = math.radians(PHI0_DEG) * np.sin(2 * np.pi * k / phases)
     phi_u, inv = np.unique(np.round(phi_k, 12), return_inverse=True)
     fs = phases * VIB_HZ
-    curves = {"vibalign": [], "pymust": []}
-    ref = {}
+    curves: dict[str, list[float]] = {
+        "vibalign": [],
+        "pymust": [],
+        "vibalign_tissue": [],
+        "pymust_tissue": [],
+    }
+    ref: dict[str, float] = {}
     for off in offsets:
         rot, pos = np.eye(3), np.array([0.0, float(off), 0.0])
-        # --- vibalign
         iq_v = world._render(rot, pos, phi_u)[inv]
-        # --- PyMUST: tissue per distinct angle, needle once (static echo)
-        xyz, amp = scene_points(world, float(off))
-        t0 = time.time()
-        tis = []
-        for phi in phi_u:
-            q = moved_points(world, xyz, float(phi)) - pos
-            tis.append(pm.image(q, amp))
-        npts, namp = needle_points(world, float(off))
-        ndl = pm.image(npts - pos, namp) if len(npts) else np.zeros_like(tis[0])
-        log(
-            f"seed {seed} d={off:g} mm: {len(xyz)} scatterers, {len(phi_u)} angles, "
-            f"PyMUST {time.time() - t0:.0f} s"
-        )
-        if off == offsets[0]:
+        iq_vt = world._render(rot, pos, phi_u, needle=False)[inv]
+        tis, ndl = _pymust_images(world, pm, off, phi_u, seed, density, log)
+        if not ref:
             # calibrate PyMUST like vibalign: needle wall 30 dB above the speckle RMS
             i0 = int(np.argmin(np.abs(phi_u)))
             sp = float(np.mean(np.abs(tis[i0]) ** 2))
@@ -219,13 +247,15 @@ def run(seed: int, offsets, phases: int, log, density: float = DENSITY) -> dict:
             npow = float(np.mean(np.abs(ndl[wall]) ** 2)) if wall.any() else 1.0
             ref["pm_gain"] = math.sqrt(sp * 10 ** (world.scene.needle_echo_db / 10) / npow)
             ref["pm_rms"] = math.sqrt(sp)
-            ref["v_rms"] = float(np.sqrt(np.mean(np.abs(iq_v) ** 2)))
-        iq_p = np.stack(tis)[inv] + ref["pm_gain"] * ndl[None]
-        rng = np.random.default_rng([seed, 17])
+        iq_pt = np.stack(tis)[inv]
+        iq_p = iq_pt + ref["pm_gain"] * ndl[None]
         for name, iq, rms in (
             ("vibalign", iq_v, world._speckle_rms),
             ("pymust", iq_p, ref["pm_rms"]),
+            ("vibalign_tissue", iq_vt, world._speckle_rms),
+            ("pymust_tissue", iq_pt, ref["pm_rms"]),
         ):
+            rng = np.random.default_rng([seed, 17, round(off * 10)])
             fr = frames_from_iq(iq, rms, rng)
             curves[name].append(energy_metric(bandpass_energy(fr, fs=fs)))
     return {n: np.asarray(v) for n, v in curves.items()}
@@ -237,19 +267,34 @@ def main(argv=None) -> int:
     ap.add_argument("--phases", type=int, default=6, help="frames per vibration period")
     ap.add_argument("--offsets", type=float, nargs="+", default=[0.0, 1.0, 2.0, 3.0])
     ap.add_argument("--density", type=float, default=DENSITY, help="scatterers per mm^3")
+    ap.add_argument(
+        "--default-beam",
+        action="store_true",
+        help="give vibalign its default 5.5 MHz effective elevation beam, not PyMUST's",
+    )
     ap.add_argument("--out", type=Path, default=RESULTS / "pymust.json")
     args = ap.parse_args(argv)
     t_start = time.time()
-    per_seed = {"vibalign": [], "pymust": []}
+    per_seed: dict[str, list] = {}
     for seed in range(args.seeds):
         res = run(seed, args.offsets, args.phases, lambda m: print(m, flush=True), args.density)
         for k, v in res.items():
-            per_seed[k].append((v / v[0]).tolist())
+            per_seed.setdefault(k, []).append((v / v[0]).tolist())
     mean = {k: np.mean(v, axis=0) for k, v in per_seed.items()}
     rel = np.abs(mean["vibalign"] - mean["pymust"]) / np.maximum(mean["pymust"], 1e-12)
-    print(f"{'offset (mm)':>11} {'PyMUST':>8} {'vibalign':>9} {'rel diff':>9}")
+    rel_t = np.abs(mean["vibalign_tissue"] - mean["pymust_tissue"]) / np.maximum(
+        mean["pymust_tissue"], 1e-12
+    )
+    print(
+        f"{'offset (mm)':>11} {'PyMUST':>8} {'vibalign':>9} {'rel diff':>9}   "
+        f"tissue only: {'PyMUST':>7} {'vibalign':>9} {'rel diff':>9}"
+    )
     for i, off in enumerate(args.offsets):
-        print(f"{off:11.1f} {mean['pymust'][i]:8.3f} {mean['vibalign'][i]:9.3f} {rel[i]:9.1%}")
+        print(
+            f"{off:11.1f} {mean['pymust'][i]:8.3f} {mean['vibalign'][i]:9.3f} {rel[i]:9.1%}   "
+            f"{'':13}{mean['pymust_tissue'][i]:7.3f} {mean['vibalign_tissue'][i]:9.3f} "
+            f"{rel_t[i]:9.1%}"
+        )
     ok = bool(np.all(rel <= 0.15))
     print(f"within 15 % at every offset: {ok}   ({time.time() - t_start:.0f} s)")
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -260,10 +305,14 @@ def main(argv=None) -> int:
                 "seeds": args.seeds,
                 "phases": args.phases,
                 "density_per_mm3": args.density,
+                "vibalign_beam": "default" if args.default_beam else "matched to PyMUST",
                 "pymust": mean["pymust"].tolist(),
                 "vibalign": mean["vibalign"].tolist(),
                 "per_seed": per_seed,
+                "pymust_tissue_only": mean["pymust_tissue"].tolist(),
+                "vibalign_tissue_only": mean["vibalign_tissue"].tolist(),
                 "relative_difference": rel.tolist(),
+                "relative_difference_tissue_only": rel_t.tolist(),
                 "within_15_percent": ok,
                 "wall_s": time.time() - t_start,
             },
