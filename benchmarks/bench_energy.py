@@ -95,11 +95,15 @@ def bench_stream(dtype, repeats: int, pushes: int = 240) -> dict:
     t0 = time.perf_counter()
     _ = s.heatmap
     heat_ms = 1e3 * (time.perf_counter() - t0)
+    resync_ms = _median_ms(s._resync, max(1, min(repeats, 3)))  # exact recompute from ring
     return {
+        "resync_ms": resync_ms,
+        "resync_every": s.resync_every,
+        "resync_amortised_ms": resync_ms / s.resync_every,
         "dtype": np.dtype(dtype).name,
         "push_ms": 1e3 * float(np.median(per_push)),
         "push_and_metric_ms": 1e3 * float(np.median(per_push_metric)),
-        "worst_push_ms": 1e3 * float(np.median(worst)),  # includes the once-per-window resync
+        "worst_push_ms": 1e3 * float(np.median(worst)),
         "heatmap_ms": heat_ms,
     }
 
@@ -172,11 +176,15 @@ def main() -> None:
         f"targets: ref/fast >= {TARGETS['fast_vs_reference']:g}x, fast/floor <= "
         f"{TARGETS['fast_vs_floor']:g}x, streaming <= {TARGETS['stream_ms_per_frame']:g} ms"
     )
-    print(f"{'stream':8} {'push':>8} {'push+metric':>12} {'worst push':>11} {'heatmap':>8}")
+    print(
+        f"{'stream':8} {'push':>8} {'push+metric':>12} {'worst push':>11} {'heatmap':>8} "
+        f"{'resync (every N)':>18}"
+    )
     for r in stream:
         print(
             f"{r['dtype']:8} {r['push_ms']:6.2f}ms {r['push_and_metric_ms']:10.2f}ms "
-            f"{r['worst_push_ms']:9.2f}ms {r['heatmap_ms']:6.2f}ms"
+            f"{r['worst_push_ms']:9.2f}ms {r['heatmap_ms']:6.2f}ms "
+            f"{r['resync_ms']:8.1f}ms ({r['resync_every']}) = {r['resync_amortised_ms']:.3f}ms/push"
         )
     if cross:
         print("crossover (120x160, float32 input):   T  bins   matmul     rfft")
