@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vibalign import FrameBatch, InputError
+from vibalign import FrameBatch, InputError, Pose
 from vibalign.io import read_frames
 
 T, H, W = 12, 16, 20
@@ -287,3 +287,23 @@ def test_bag_dispatch_guarded(tmp_path, monkeypatch):
     monkeypatch.delattr(vibalign.io, "_bags", raising=False)
     with pytest.raises(InputError, match="ROS bags"):
         read_frames(p)
+
+
+def test_session_file_reads_only_completed_acquisitions(tmp_path):
+    from vibalign.session import Acquisition, H5SessionWriter
+
+    rng = np.random.default_rng(0)
+    path = tmp_path / "session.h5"
+    writer = H5SessionWriter(path)
+    writer.begin({"axis": "translation"}, {})
+    windows = []
+    for i in range(3):
+        frames = rng.integers(0, 255, size=(8, 6, 5), dtype=np.uint8)
+        windows.append(frames)
+        batch = FrameBatch(frames, fs=20.0, timestamps=np.arange(8) / 20.0 + i)
+        writer.add(Acquisition(index=i, pose=Pose(), position=0.0, energy=0.0, frames=batch))
+    writer.end("converged", "")
+    writer.close()
+    batch = read_frames(path)
+    np.testing.assert_array_equal(batch.frames, np.concatenate(windows))
+    assert batch.fs == 20.0 and batch.meta["format"] == "vibalign-session"

@@ -105,6 +105,21 @@ def _read_numpy(path: Path) -> tuple[np.ndarray, float | None, np.ndarray | None
     return frames, _positive_rate(fs, "'fs'", path), ts, {"format": "npz"}
 
 
+def _is_session_file(path: Path) -> bool:
+    from ..session._replay import _is_session_file as is_session
+
+    return is_session(path)
+
+
+def _read_session(path: Path):
+    """Frames of the completed acquisitions of a vibalign session file (also after a crash)."""
+    from ..session import ReplayFrameSource
+
+    with ReplayFrameSource(path) as source:
+        batch = source.acquire(source.n_frames)
+    return batch.frames, batch.fs, batch.timestamps, {"format": "vibalign-session"}
+
+
 def _read_hdf5(path: Path, dataset: str | None):
     import h5py
 
@@ -417,6 +432,8 @@ def read_frames(
         frames, fs, ts, meta = _read_video(p)
     elif suffix in (".npy", ".npz"):
         frames, fs, ts, meta = _read_numpy(p)
+    elif suffix in HDF5_SUFFIXES and dataset is None and _is_session_file(p):
+        frames, fs, ts, meta = _read_session(p)
     elif suffix in HDF5_SUFFIXES:
         frames, fs, ts, meta = _read_hdf5(p, dataset)
     elif _is_dicom(p):
