@@ -19,6 +19,7 @@ from ._errors import (
     VibratorFaultError,
 )
 from ._types import Axis, FrameBatch, Pose, ProbeMove
+from .energy import StreamingEnergy, bandpass_energy, energy_metric, resample_uniform
 
 __all__ = [
     "Axis",
@@ -31,7 +32,11 @@ __all__ = [
     "ProbeMove",
     "RobotFaultError",
     "SessionFormatError",
+    "StreamingEnergy",
     "VibalignError",
     "VibratorFaultError",
     "__version__",
+    "bandpass_energy",
+    "energy_metric",
+    "resample_uniform",
 ]

@@ -15,9 +15,15 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 __all__ = ["Axis", "FrameBatch", "Pose", "ProbeMove"]
+
+
+def _rotation():
+    # scipy.spatial takes ~0.8 s to import: load it only when a pose is turned
+    from scipy.spatial.transform import Rotation
+
+    return Rotation
 
 
 class Axis(str, enum.Enum):
@@ -97,12 +103,12 @@ class Pose:
     def from_rotvec(cls, position_mm, rotvec_deg) -> Pose:
         return cls(
             position_mm,
-            Rotation.from_rotvec(np.asarray(rotvec_deg, float), degrees=True).as_matrix(),
+            _rotation().from_rotvec(np.asarray(rotvec_deg, float), degrees=True).as_matrix(),
         )
 
     @property
     def rotvec_deg(self) -> np.ndarray:
-        return Rotation.from_matrix(self.rotation).as_rotvec(degrees=True)
+        return _rotation().from_matrix(self.rotation).as_rotvec(degrees=True)
 
     def as_vector(self) -> np.ndarray:
         """``[x, y, z, rx, ry, rz]`` in mm and degrees (rotation vector)."""
@@ -114,7 +120,7 @@ class Pose:
         The rotation turns about ``pivot_mm`` (a point given in the probe frame).
         """
         pivot_world = self.position_mm + self.rotation @ np.asarray(pivot_mm, float)
-        d_rot = Rotation.from_rotvec(np.asarray(move.rotation_deg), degrees=True).as_matrix()
+        d_rot = _rotation().from_rotvec(np.asarray(move.rotation_deg), degrees=True).as_matrix()
         new_rot = self.rotation @ d_rot
         # rotate the probe origin about the pivot, then translate in the (old) probe frame
         origin = pivot_world + new_rot @ (-np.asarray(pivot_mm, float))
@@ -125,7 +131,7 @@ class Pose:
         """``[dx, dy, dz, rx, ry, rz]`` of this pose in ``other``'s probe frame (mm, deg)."""
         r_rel = other.rotation.T @ self.rotation
         t_rel = other.rotation.T @ (self.position_mm - other.position_mm)
-        return np.concatenate([t_rel, Rotation.from_matrix(r_rel).as_rotvec(degrees=True)])
+        return np.concatenate([t_rel, _rotation().from_matrix(r_rel).as_rotvec(degrees=True)])
 
 
 @dataclass(frozen=True)
