@@ -277,7 +277,14 @@ def main(argv=None) -> int:
     t_start = time.time()
     per_seed: dict[str, list] = {}
     for seed in range(args.seeds):
-        res = run(seed, args.offsets, args.phases, lambda m: print(m, flush=True), args.density)
+        res = run(
+            seed,
+            args.offsets,
+            args.phases,
+            lambda m: print(m, flush=True),
+            args.density,
+            matched=not args.default_beam,
+        )
         for k, v in res.items():
             per_seed.setdefault(k, []).append((v / v[0]).tolist())
     mean = {k: np.mean(v, axis=0) for k, v in per_seed.items()}
