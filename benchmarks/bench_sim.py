@@ -41,10 +41,10 @@ def bench(preset: str, reps: int, frames: int = 60) -> dict:
         _, w, c = _timed(lambda: world.source.acquire(frames))
         walls.append(w)
         cpus.append(c)
-    # a closed-loop-like pattern: a small move, then one acquisition (cold every time)
+    # a closed-loop-like pattern: a small move to a new pose, then one acquisition
     moves = []
-    for k in range(min(reps, 5)):
-        world.robot.move(ProbeMove.along("translation", 0.25 if k % 2 else -0.25))
+    for _ in range(min(reps, 5)):
+        world.robot.move(ProbeMove.along("translation", -0.15))
         moves.append(_timed(lambda: world.source.acquire(frames))[1])
     h, w = world.imaging.shape
     warm = float(np.median(walls))
