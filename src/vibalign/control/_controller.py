@@ -312,6 +312,8 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
     e_ref = cfg.e_max if cfg.e_max is not None else e_max_seen
     e_low = cfg.low_energy_fraction * e_ref
     margin = cfg.threshold * e_ref if cfg.normalize else cfg.threshold
+    if any(abs(p - x) < cfg.min_step for x, _ in state.history):
+        margin = 0.0  # back at a visited position: take the bracket there is (no cycles)
 
     def prop(diff: float) -> float:
         return min(max(cfg.kp * abs(diff), cfg.min_step), cfg.max_step)
