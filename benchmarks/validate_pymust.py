@@ -127,7 +127,7 @@ def needle_points(world: SimWorld, offset_mm: float):
 class Pymust:
     """Plane-wave SIMUS + DAS imaging of point sets onto the vibalign pixel grid."""
 
-    def __init__(self, world: SimWorld):
+    def __init__(self, world: SimWorld, *, apodized: bool = False):
         try:
             import pymust
         except ImportError:
@@ -144,6 +144,10 @@ class Pymust:
         p.c = world.imaging.sound_speed_mm_per_us * 1e6 * 1e-3  # mm/us -> m/s
         p.fs = 4 * p.fc
         p.radius = float("inf")
+        if apodized:  # Hann transmit apodization, receive f-number 1.5: lower side lobes
+            p.TXapodization = np.hanning(66)[1:-1]
+            p.fnumber = 1.5
+        self.apodized = apodized
         self.param = p
         self.opt = pymust.utils.Options()
         self.opt.WaitBar = False
@@ -195,7 +199,8 @@ def wall_mask(world: SimWorld, offset_mm: float) -> np.ndarray:
 
 def _pymust_images(world, pm, off, phi_u, seed, density, log):
     """PyMUST tissue images per distinct angle and the needle image (cached on disk)."""
-    cache = RESULTS / f"pymust_cache_s{seed}_d{off:g}_n{len(phi_u)}_rho{density:g}.npz"
+    apo = "_apo" if pm.apodized else ""
+    cache = RESULTS / f"pymust_cache_s{seed}_d{off:g}_n{len(phi_u)}_rho{density:g}{apo}.npz"
     if cache.exists():
         with np.load(cache) as z:
             return list(z["tissue"]), z["needle"]
@@ -218,11 +223,17 @@ def _pymust_images(world, pm, off, phi_u, seed, density, log):
 
 
 def run(
-    seed: int, offsets, phases: int, log, density: float = DENSITY, matched: bool = True
+    seed: int,
+    offsets,
+    phases: int,
+    log,
+    density: float = DENSITY,
+    matched: bool = True,
+    apodized: bool = False,
 ) -> dict:
     """Energy per offset for both simulators, with and without the needle echo."""
     world = make_world(seed, density, matched=matched)
-    pm = Pymust(world)
+    pm = Pymust(world, apodized=apodized)
     k = np.arange(phases)
     phi_k = math.radians(PHI0_DEG) * np.sin(2 * np.pi * k / phases)
     phi_u, inv = np.unique(np.round(phi_k, 12), return_inverse=True)
@@ -272,6 +283,11 @@ def main(argv=None) -> int:
         action="store_true",
         help="give vibalign its default 5.5 MHz effective elevation beam, not PyMUST's",
     )
+    ap.add_argument(
+        "--apodized",
+        action="store_true",
+        help="PyMUST with Hann transmit apodization and receive f-number 1.5",
+    )
     ap.add_argument("--out", type=Path, default=RESULTS / "pymust.json")
     args = ap.parse_args(argv)
     t_start = time.time()
@@ -284,6 +300,7 @@ def main(argv=None) -> int:
             lambda m: print(m, flush=True),
             args.density,
             matched=not args.default_beam,
+            apodized=args.apodized,
         )
         for k, v in res.items():
             per_seed.setdefault(k, []).append((v / v[0]).tolist())
@@ -313,6 +330,7 @@ def main(argv=None) -> int:
                 "phases": args.phases,
                 "density_per_mm3": args.density,
                 "vibalign_beam": "default" if args.default_beam else "matched to PyMUST",
+                "pymust_apodized": args.apodized,
                 "pymust": mean["pymust"].tolist(),
                 "vibalign": mean["vibalign"].tolist(),
                 "per_seed": per_seed,
