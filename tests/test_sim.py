@@ -318,3 +318,11 @@ def test_vibration_settings_follow_the_vibrator():
     assert np.max(np.abs(phi)) == pytest.approx(math.radians(5.0), rel=1e-3)
     spec = np.abs(np.fft.rfft(phi[:-1]))
     assert np.argmax(spec) == 3
+
+
+def test_first_order_beam_update_matches_exact_lookup(world):
+    pose = world.pose
+    phis = np.array([math.radians(10.0), math.radians(-7.0)])
+    fast = world._render(pose.rotation, pose.position_mm, phis)
+    exact = world._render(pose.rotation, pose.position_mm, phis, exact=True)
+    assert np.linalg.norm(fast - exact) / np.linalg.norm(exact) < 1e-3
