@@ -113,8 +113,13 @@ def plot_snapshots(session, *, path=None, indices=None):
     )
     for col, i in enumerate(idx):
         a = acqs[i]
-        frame = np.asarray(a.frames.frames[0], dtype=float)
-        axes[0, col].imshow(frame, cmap="gray", aspect="auto")
+        raw = a.frames.frames[0]
+        # a fixed grey scale, as the scanner shows it: autoscaling would make frames
+        # without the bright needle look brighter
+        top = 255.0 if raw.dtype == np.uint8 else (65535.0 if raw.dtype == np.uint16 else None)
+        axes[0, col].imshow(
+            np.asarray(raw, dtype=float), cmap="gray", vmin=0, vmax=top, aspect="auto"
+        )
         label = f"step {i}: {a.position:+.2f} {unit}"
         if a.truth and key in a.truth:
             label += f"\n(true {a.truth[key]:+.2f} {unit})"
