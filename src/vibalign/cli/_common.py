@@ -11,6 +11,7 @@ from typing import Any, TypeVar
 import typer
 
 from .._errors import VibalignError
+from .._json import json_safe
 
 __all__ = ["echo_json", "fail", "user_errors", "warn"]
 
@@ -47,6 +48,6 @@ def user_errors(func: F) -> F:
 
 
 def echo_json(obj: Any) -> None:
-    """Print exactly one JSON object on stdout."""
-    sys.stdout.write(json.dumps(obj, allow_nan=False) + "\n")
+    """Print exactly one JSON object on stdout (NaN and inf become null)."""
+    sys.stdout.write(json.dumps(json_safe(obj), allow_nan=False) + "\n")
     sys.stdout.flush()

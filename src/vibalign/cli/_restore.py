@@ -289,9 +289,7 @@ def register(app: typer.Typer) -> None:
                 d.close()
         summary["wall_s"] = round(time.perf_counter() - t0, 2)
         if json_out:
-            from ..control._report import _finite
-
-            echo_json(_finite(summary))
+            echo_json(summary)
             return
         for c in summary["cases"]:
             u = c["unit"]

@@ -252,7 +252,7 @@ def inspect_cmd(
         fig.savefig(plot, dpi=120)
         summary["plot"] = str(plot)
     if json_output:
-        echo_json(_finite(summary))
+        echo_json(summary)
         return
     s = summary
     print(f"{s['path']}  (format {s['format_version']})")
@@ -277,16 +277,6 @@ def inspect_cmd(
             print(f"    {i:<4d} {p:+10.4f} {en:10.4g}    {pose}")
     if plot is not None:
         print(f"  figure     {plot}")
-
-
-def _finite(obj):
-    if isinstance(obj, float):
-        return obj if np.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_finite(v) for v in obj]
-    return obj
 
 
 def _grid_step(size: int) -> int:

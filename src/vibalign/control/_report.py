@@ -4,7 +4,6 @@ write a report folder (traces, snapshots, video, sessions, summary)."""
 from __future__ import annotations
 
 import json
-import math
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -13,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from .._errors import VibalignError
+from .._json import json_safe
 from .._types import Axis
 from ._calibrate import calibrate
 from ._config import RestoreConfig
@@ -213,19 +213,9 @@ def run_demo(
         }
         cases.append(res)
     summary = {"preset": preset, "seed": seed, "calibrated": calibrate_first, "cases": cases}
-    (out / "summary.json").write_text(json.dumps(_finite(summary), indent=2), encoding="utf-8")
+    (out / "summary.json").write_text(json.dumps(json_safe(summary), indent=2), encoding="utf-8")
     (out / "report.md").write_text(_markdown(summary), encoding="utf-8")
     return summary
-
-
-def _finite(obj):
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    return obj
 
 
 def _markdown(summary: dict[str, Any]) -> str:

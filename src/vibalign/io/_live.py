@@ -7,9 +7,8 @@ import sys
 import time
 from typing import Any
 
-import numpy as np
-
 from .._errors import FrameTimeoutError, InputError
+from .._json import json_safe
 
 __all__ = ["live_energy"]
 
@@ -181,7 +180,7 @@ def live_energy(
         "status": status,
     }
     if json_output:
-        sys.stdout.write(json.dumps(_finite(summary), allow_nan=False) + "\n")
+        sys.stdout.write(json.dumps(json_safe(summary), allow_nan=False) + "\n")
         sys.stdout.flush()
     else:
         last_txt = f"{summary['last']:.4g}" if summary["last"] is not None else "n/a"
@@ -190,13 +189,3 @@ def live_energy(
             f"dropped {summary['dropped']}, duplicated {summary['duplicated']} ({status})"
         )
     return summary
-
-
-def _finite(obj):
-    if isinstance(obj, float):
-        return obj if np.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_finite(v) for v in obj]
-    return obj
