@@ -291,3 +291,23 @@ def test_flank_center_is_exact_for_a_gaussian():
     pts = [(-1.5, g(-1.5)), (2.2, g(2.2))]
     assert flank_center(pts, width=2.0) == pytest.approx(0.37, abs=1e-9)
     assert flank_center([(1.0, 1.0), (1.0, 2.0)], width=1.0) == 1.0
+
+
+def _bump_then_peak(x):
+    # broad rotation peak at 0 over a floor, and a narrow bump at -12.5 deg (the start)
+    return (
+        0.7
+        + 0.3 * math.exp(-0.5 * (x / 5.0) ** 2)
+        + 0.05 * math.exp(-0.5 * ((x + 12.5) / 1.5) ** 2)
+    )
+
+
+def test_flank_strategy_leaves_a_bump_when_a_flank_finds_more_energy():
+    # the start is a local bump: Phase 1 and the reverse step bracket it, and the way to
+    # its +flank finds far more energy; the run must go on to the real peak
+    cfg = RestoreConfig(axis="rotation", kp=35.0, threshold=0.01, width=5.0)
+    final, status, commands, _ = drive(_bump_then_peak, -12.5, cfg)
+    assert status == "converged"
+    assert abs(final) < 1.0
+    assert any(c.note == "resume seek" for c in commands)
+    assert all(abs(c.move) <= 5.0 + 1e-9 for c in commands)

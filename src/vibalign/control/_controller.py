@@ -432,6 +432,9 @@ def _flank_step(base, state, obs, history, center: float, refinements: int):
     travel = cfg.limits.max_travel(cfg.axis)
     # symmetric flanks, closer in when one would lie beyond the travel limit
     d = max(min(cfg.flank_distance, travel - center, center + travel), cfg.min_step)
+    moved = _outranked(base, state, obs, history, center, d, refinements)
+    if moved is not None:
+        return moved
     found, missing = [], []
     for target in (center - d, center + d):
         near = [h for h in history if abs(h[0] - target) <= 0.3 * d]
@@ -443,12 +446,46 @@ def _flank_step(base, state, obs, history, center: float, refinements: int):
         target = min(missing, key=lambda t: abs(t - p))
         new = dataclasses.replace(base, phase=Phase.REFINE, center=center, refinements=refinements)
         return new, Command(move=target - p, note="flank")
-    c = global_peak(history)
-    if c is None or not (min(found)[0] <= c <= max(found)[0]):
+    lo, hi = min(found)[0], max(found)[0]
+    # the fit over the positions between the flanks only: the far tail and other bumps
+    # (a local maximum left behind) would pull a log-parabola off the peak
+    c = global_peak([h for h in history if lo - 1e-9 <= h[0] <= hi + 1e-9])
+    if c is None or not (lo <= c <= hi):
         c = flank_center(found, width=_width(cfg, history))
     if refinements + 1 >= cfg.refine_iterations or abs(c - center) < cfg.min_step:
         return _done(state, obs, history, "converged", c - p, "to centre")
     return _flank_step(base, state, obs, history, c, refinements + 1)
+
+
+def _outranked(base, state, obs, history, center: float, d: float, refinements: int):
+    """Leave a bracket that was a local bump: the way to a flank found more energy.
+
+    When the best visited position lies more than half a flank distance from the
+    centre and beats every energy measured near the centre by more than the noise
+    margin ``T``, the centre was a local maximum (a speckle bump, or two equal
+    energies on a flat top): re-centre on the new best when it is bracketed, else
+    resume the seek towards it.  ``None`` when the centre stands.
+    """
+    cfg = base.config
+    xs, es = _merged(history)
+    i = max(range(len(xs)), key=es.__getitem__)
+    near = [e for x, e in zip(xs, es, strict=True) if abs(x - center) <= 0.5 * d]
+    e_ref = cfg.e_max if cfg.e_max is not None else base.e_max_seen
+    margin = cfg.threshold * e_ref if cfg.normalize else cfg.threshold
+    if abs(xs[i] - center) <= 0.5 * d or not near or es[i] <= max(near) + margin:
+        return None
+    e_low = cfg.low_energy_fraction * e_ref
+    p = obs.position
+    target = peak_estimate(history, e_low=e_low, margin=margin)
+    if target is not None and abs(target - center) > 0.5 * d:
+        return _flank_step(base, state, obs, history, target, refinements)
+    direction = 1 if xs[i] > center else -1
+    travel = cfg.limits.max_travel(cfg.axis)
+    if abs(xs[i]) >= travel - cfg.min_step:
+        return None  # the best lies at the travel limit: nothing beyond to seek
+    new = dataclasses.replace(base, phase=Phase.SEEK, direction=direction, center=None)
+    move = xs[i] + direction * cfg.probe_step - p
+    return new, Command(move=move, note="resume seek")
 
 
 def _width(cfg: RestoreConfig, history) -> float:
