@@ -31,7 +31,7 @@ def test_sim_restores_a_12_5_deg_rotation_within_1_deg(offset, seed):
     # has a clear peak, unlike the small preset's.  Default (uncalibrated) gains; the
     # controller sees only energies and measured positions.  For some seeds and steep
     # insertion angles the simulated energy maximum itself lies 1-2 deg from the true
-    # plane (docs/algorithm.md); these two seeds end 0.38 and 0.12 deg from it.
+    # plane (docs/algorithm.md); these two seeds end 0.56 and 0.37 deg from it.
     cfg = RestoreConfig(axis="rotation")
     res = run_case(
         "rotation", offset, seed=seed, preset="default", config=cfg, calibrate_first=False

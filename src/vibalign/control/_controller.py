@@ -447,14 +447,36 @@ def _flank_step(base, state, obs, history, center: float, refinements: int):
         new = dataclasses.replace(base, phase=Phase.REFINE, center=center, refinements=refinements)
         return new, Command(move=target - p, note="flank")
     lo, hi = min(found)[0], max(found)[0]
-    # the fit over the positions between the flanks only: the far tail and other bumps
-    # (a local maximum left behind) would pull a log-parabola off the peak
-    c = global_peak([h for h in history if lo - 1e-9 <= h[0] <= hi + 1e-9])
+    c = global_peak(_basin(history, _margin(base)))
     if c is None or not (lo <= c <= hi):
         c = flank_center(found, width=_width(cfg, history))
     if refinements + 1 >= cfg.refine_iterations or abs(c - center) < cfg.min_step:
         return _done(state, obs, history, "converged", c - p, "to centre")
     return _flank_step(base, state, obs, history, c, refinements + 1)
+
+
+def _margin(base) -> float:
+    """The noise margin ``T`` in energy units."""
+    cfg = base.config
+    e_ref = cfg.e_max if cfg.e_max is not None else base.e_max_seen
+    return cfg.threshold * e_ref if cfg.normalize else cfg.threshold
+
+
+def _basin(history, margin: float):
+    """The merged positions of the best one's basin: outwards from the best while the
+    energy does not rise again by more than ``margin`` above its running minimum.
+    A local maximum left behind beyond a dip (over the rotation's high floor, above
+    half the best energy too) would otherwise pull the log-parabola off the peak."""
+    xs, es = _merged(history)
+    i = max(range(len(xs)), key=es.__getitem__)
+    keep = [i]
+    for way in (-1, 1):
+        low, j = es[i], i + way
+        while 0 <= j < len(xs) and es[j] <= low + margin:
+            low = min(low, es[j])
+            keep.append(j)
+            j += way
+    return [(xs[j], es[j]) for j in sorted(keep)]
 
 
 def _outranked(base, state, obs, history, center: float, d: float, refinements: int):
@@ -471,7 +493,7 @@ def _outranked(base, state, obs, history, center: float, d: float, refinements: 
     i = max(range(len(xs)), key=es.__getitem__)
     near = [e for x, e in zip(xs, es, strict=True) if abs(x - center) <= 0.5 * d]
     e_ref = cfg.e_max if cfg.e_max is not None else base.e_max_seen
-    margin = cfg.threshold * e_ref if cfg.normalize else cfg.threshold
+    margin = _margin(base)
     if abs(xs[i] - center) <= 0.5 * d or not near or es[i] <= max(near) + margin:
         return None
     e_low = cfg.low_energy_fraction * e_ref
