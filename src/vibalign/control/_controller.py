@@ -485,8 +485,9 @@ def _outranked(base, state, obs, history, center: float, d: float, refinements: 
     When the best visited position lies more than half a flank distance from the
     centre and beats every energy measured near the centre by more than the noise
     margin ``T``, the centre was a local maximum (a speckle bump, or two equal
-    energies on a flat top): re-centre on the new best when it is bracketed, else
-    resume the seek towards it.  ``None`` when the centre stands.
+    energies on a flat top): re-centre on the new best when it is bracketed (and
+    its estimate lies far from the centre), else resume the seek towards it.  ``None``
+    when the centre stands.
     """
     cfg = base.config
     xs, es = _merged(history)
@@ -499,8 +500,10 @@ def _outranked(base, state, obs, history, center: float, d: float, refinements: 
     e_low = cfg.low_energy_fraction * e_ref
     p = obs.position
     target = peak_estimate(history, e_low=e_low, margin=margin)
-    if target is not None and abs(target - center) > 0.5 * d:
-        return _flank_step(base, state, obs, history, target, refinements)
+    if target is not None:  # the best is bracketed: re-centre on it when it is far
+        if abs(target - center) > 0.5 * d:
+            return _flank_step(base, state, obs, history, target, refinements)
+        return None
     direction = 1 if xs[i] > center else -1
     travel = cfg.limits.max_travel(cfg.axis)
     if abs(xs[i]) >= travel - cfg.min_step:
