@@ -82,10 +82,22 @@ def served():
         s.shutdown()
 
 
+_open_clients: list[RawClient] = []
+
+
+@pytest.fixture(autouse=True)
+def _close_raw_clients():
+    # a failing assertion must not leak a socket into a later test (ResourceWarning = error)
+    yield
+    while _open_clients:
+        _open_clients.pop().close()
+
+
 class RawClient:
     def __init__(self, addr):
         self.sock = socket.create_connection(addr, timeout=5)
         self.f = self.sock.makefile("rb")
+        _open_clients.append(self)
 
     def send(self, raw: bytes):
         self.sock.sendall(raw)
@@ -130,15 +142,19 @@ def test_heartbeat_keeps_motor_running_and_silence_stops_it(served):
     time.sleep(2.0)  # longer than the watchdog, with heartbeats every 0.05 s
     assert vib.running and srv.watchdog_trips == 0
     rv.close()
+    # one client at a time: let the server see the first one go before the next connects
+    assert _wait(lambda: srv._client_thread is None or not srv._client_thread.is_alive())
 
     raw = RawClient(srv.address)  # a PC that goes silent after start
-    assert raw.req("start")["ok"]
-    assert vib.running
-    assert _wait(lambda: not vib.running)
-    assert srv.watchdog_trips == 1
-    st = raw.req("status", rid=2)["result"]
-    assert st["running"] is False and st["stopped_by"] == "watchdog"
-    raw.close()
+    try:
+        assert raw.req("start")["ok"]
+        assert vib.running
+        assert _wait(lambda: not vib.running)
+        assert srv.watchdog_trips == 1
+        st = raw.req("status", rid=2)["result"]
+        assert st["running"] is False and st["stopped_by"] == "watchdog"
+    finally:
+        raw.close()
     _wait(lambda: srv._client_thread is None or not srv._client_thread.is_alive())
     with RemoteVibrator(*srv.address) as late:
         with pytest.raises(VibratorFaultError, match="watchdog"):
