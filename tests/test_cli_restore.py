@@ -78,3 +78,24 @@ def test_demo_quick_writes_the_report(tmp_path):
         assert (out / c["files"]["trace"]).stat().st_size > 0
         assert (out / c["files"]["snapshots"]).stat().st_size > 0
     assert (out / "report.md").read_text().startswith("# vibalign demo report (SIMULATION)")
+
+
+def test_dry_run_is_for_the_ur_and_reaches_its_adapter(monkeypatch):
+    res = invoke("restore", "--axis", "translation", "--dry-run")
+    assert res.exit_code == 2 and "--dry-run applies to --world ur" in res.output
+
+    import vibalign.hardware.ur as ur
+
+    seen = {}
+
+    def fake_connect(host, *, dry_run=False, **kw):
+        seen.update(host=host, dry_run=dry_run)
+        raise ur.RobotFaultError("no controller at this address (test)")
+
+    monkeypatch.setattr(ur, "connect_ur", fake_connect)
+    res = invoke(
+        "restore", "--world", "ur", "--robot-host", "ur.invalid", "--capture", "0",
+        "--vibrator", "tcp://127.0.0.1:1", "--dry-run",
+    )  # fmt: skip
+    assert seen == {"host": "ur.invalid", "dry_run": True}
+    assert res.exit_code == 2 and "no controller at this address" in res.output

@@ -118,6 +118,12 @@ def register(app: typer.Typer) -> None:
             str | None,
             typer.Option("--vibrator", help="UR: tcp://host:port or a VESC serial port."),
         ] = None,
+        dry_run: Annotated[
+            bool,
+            typer.Option(
+                "--dry-run", help="UR: read the arm and print every planned moveL; never move."
+            ),
+        ] = False,
         json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
     ) -> None:
         """Restore the needle plane along one axis using only the vibration energy."""
@@ -131,6 +137,8 @@ def register(app: typer.Typer) -> None:
             cfg = cfg.replace(strategy=strategy)
         if world != "sim" and (offset_mm or rotation_deg):
             raise fail("--offset-mm / --rotation-deg only apply to --world sim")
+        if dry_run and world != "ur":
+            raise fail("--dry-run applies to --world ur (the simulator never moves a real arm)")
         sinks = [_record_sink(record)] if record else []
         w = open_world(
             world,
@@ -139,6 +147,7 @@ def register(app: typer.Typer) -> None:
             robot_host=robot_host,
             capture=capture,
             vibrator=vibrator,
+            dry_run=dry_run,
         )
         with w:
             if w.sim is not None:
