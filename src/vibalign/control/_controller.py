@@ -237,28 +237,23 @@ def _done(state, obs, history, status, move=0.0, note=""):
     if abs(move) > cap * (1 + 1e-9):
         # the final move is longer than one step: go there step by step, then stop
         goal = obs.position + move
-        new = dataclasses.replace(
-            state,
-            phase=Phase.REFINE,
-            iteration=state.iteration + 1,
-            prev_energy=obs.energy,
-            prev_position=obs.position,
-            e_max_seen=max(state.e_max_seen, obs.energy),
-            history=history,
-            goal=goal,
-        )
+        new = _advanced(state, obs, history, phase=Phase.REFINE, goal=goal)
         return new, Command(move=math.copysign(cap, move), note=f"towards {note or status}")
-    new = dataclasses.replace(
+    new = _advanced(state, obs, history, phase=Phase.DONE, status=status)
+    return new, Command(move=move, done=True, status=status, note=note or status)
+
+
+def _advanced(state, obs, history, **changes):
+    """``state`` after taking ``obs`` into account, with ``changes`` on top."""
+    return dataclasses.replace(
         state,
-        phase=Phase.DONE,
         iteration=state.iteration + 1,
         prev_energy=obs.energy,
         prev_position=obs.position,
         e_max_seen=max(state.e_max_seen, obs.energy),
         history=history,
-        status=status,
+        **changes,
     )
-    return new, Command(move=move, done=True, status=status, note=note or status)
 
 
 def step(state: ControllerState, observation: Observation) -> tuple[ControllerState, Command]:
