@@ -296,14 +296,7 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
     obs = Observation(energy=e, position=p)
     history = (*state.history, (p, e))
     e_max_seen = max(state.e_max_seen, e)
-    base = dataclasses.replace(
-        state,
-        iteration=state.iteration + 1,
-        prev_energy=e,
-        prev_position=p,
-        e_max_seen=e_max_seen,
-        history=history,
-    )
+    base = _advanced(state, obs, history)
     e_ref = cfg.e_max if cfg.e_max is not None else e_max_seen
     e_low = cfg.low_energy_fraction * e_ref
     margin = cfg.threshold * e_ref if cfg.normalize else cfg.threshold
