@@ -76,7 +76,14 @@ class SceneConfig(_Base):
     tip_depth_mm : float
         Depth of the needle tip below the skin.
     tip_lateral_mm : float or None
-        Lateral position of the tip; ``None`` centres the imaged part of the shaft.
+        Lateral position of the tip.
+    entry_lateral_mm : float or None
+        Lateral position where the shaft crosses the skin (depth 0), used when
+        ``tip_lateral_mm`` is None.  An in-plane insertion enters beside the probe's end,
+        ``entry_lateral_mm <= -width_mm / 2`` (the needle comes from the -x side).  With
+        both None the imaged part of the shaft is centred laterally, which puts the skin
+        entry under the array for steep needles: the hardest case for rotation, since the
+        shaft then lies close to the probe's centre line that rotations turn about.
     needle_echo_db : float
         Needle echo RMS above the speckle RMS when in plane (a specular steel surface is
         ~30 dB above soft-tissue speckle).
@@ -116,6 +123,7 @@ class SceneConfig(_Base):
     insertion_angle_deg: float = 50.0
     tip_depth_mm: float = 30.0
     tip_lateral_mm: float | None = None
+    entry_lateral_mm: float | None = None
     needle_echo_db: float = 30.0
     needle_reflector_density_per_mm2: float = 40.0
     needle_echo_rotates: bool = False
@@ -175,6 +183,13 @@ class SceneConfig(_Base):
         _check(1.0 <= self.tip_depth_mm <= 80.0, c + "tip_depth_mm", "use 1-80 mm")
         if self.tip_lateral_mm is not None:
             _finite(self, ["tip_lateral_mm"])
+        if self.entry_lateral_mm is not None:
+            _finite(self, ["entry_lateral_mm"])
+            _check(
+                self.tip_lateral_mm is None,
+                c + "entry_lateral_mm",
+                "give tip_lateral_mm or entry_lateral_mm, not both",
+            )
         _check(-20.0 <= self.needle_echo_db <= 60.0, c + "needle_echo_db", "use -20..60 dB")
         _check(
             self.needle_reflector_density_per_mm2 > 0,

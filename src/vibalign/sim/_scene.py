@@ -51,17 +51,20 @@ class Needle:
 def make_needle(scene: SceneConfig, imaging: ImagingConfig) -> Needle:
     """Place the needle in the plane y = 0 from the scene's angle and tip depth.
 
-    With ``tip_lateral_mm=None`` the imaged part of the shaft is centred laterally.
+    The tip's lateral position is ``tip_lateral_mm``; else it follows from the skin entry
+    point ``entry_lateral_mm``; with both None the imaged part of the shaft is centred.
     """
     a = math.radians(scene.insertion_angle_deg)
     d = np.array([math.cos(a), 0.0, math.sin(a)])
     zt = scene.tip_depth_mm
-    if scene.tip_lateral_mm is None:
+    if scene.tip_lateral_mm is not None:
+        xt = scene.tip_lateral_mm
+    elif scene.entry_lateral_mm is not None:
+        xt = scene.entry_lateral_mm + zt / math.tan(a)
+    else:
         z_top = max(imaging.depth_range_mm[0], zt - scene.needle_length_mm * math.sin(a), 0.0)
         z_top = min(z_top, zt)
         xt = 0.5 * (zt - z_top) / math.tan(a)
-    else:
-        xt = scene.tip_lateral_mm
     return Needle(np.array([xt, 0.0, zt]), d, scene.needle_radius_mm, scene.needle_length_mm)
 
 
