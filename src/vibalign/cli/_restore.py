@@ -330,6 +330,14 @@ def register(app: typer.Typer) -> None:
         axis: Annotated[
             list[str] | None, typer.Option("--axis", help="Only this axis (repeatable).")
         ] = None,
+        geometry: Annotated[
+            str,
+            typer.Option(
+                "--geometry",
+                help="Needle placement: inplane (skin entry beside the probe's end) or "
+                "centred (imaged shaft centred under the probe; hardest for rotation).",
+            ),
+        ] = "inplane",
     ) -> None:
         """The paper's protocol (1-3 mm, 2.5-12.5°, both signs) in simulation."""
         from ..control._benchmark import format_table, run_paper_benchmark
@@ -342,6 +350,7 @@ def register(app: typer.Typer) -> None:
             out=out,
             log=None if json_out else (lambda m: print(m, file=sys.stderr)),
             axes=tuple(axis) if axis else ("translation", "rotation"),
+            geometry=geometry,
         )
         if json_out:
             echo_json(result["summary"])

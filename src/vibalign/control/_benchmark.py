@@ -23,6 +23,7 @@ from .._types import Axis
 from ._config import RestoreConfig
 
 __all__ = [
+    "GEOMETRIES",
     "PAPER_FIGURES",
     "ROTATIONS_DEG",
     "TRANSLATIONS_MM",
@@ -42,19 +43,50 @@ PAPER_FIGURES = {
     "rotation": {"mean": 0.51, "std": 0.19, "worst": 0.91, "unit": "deg"},
 }
 CNR_VISIBLE = 3.0
+#: Needle placements the protocol can draw (see :func:`trial_specs`).
+GEOMETRIES = ("inplane", "centred")
+#: Skin entry this far beyond the end of the array (in-plane insertion), drawn per trial.
+ENTRY_GAP_MM = (2.0, 8.0)
+
+
+def _placement(geometry: str, gap_mm: float, preset: str) -> dict[str, float]:
+    """Simulator overrides that place the needle for ``geometry``."""
+    if geometry == "centred":
+        return {}
+    from ..sim._config import PRESETS, ImagingConfig
+
+    width = float(PRESETS[preset]["imaging"].get("width_mm", ImagingConfig().width_mm))
+    return {"entry_lateral_mm": round(-(0.5 * width + gap_mm), 2)}
+
+
+def _check_geometry(geometry: str) -> None:
+    if geometry not in GEOMETRIES:
+        raise InputError(f"geometry: expected one of {', '.join(GEOMETRIES)}, got {geometry!r}")
 
 
 def trial_specs(
-    trials: int, *, seed: int = 0, preset: str = "default", axes=("translation", "rotation")
+    trials: int,
+    *,
+    seed: int = 0,
+    preset: str = "default",
+    axes=("translation", "rotation"),
+    geometry: str = "inplane",
 ) -> list[dict[str, Any]]:
     """Every trial of the protocol: axis, signed offset, seed and simulator overrides.
 
     Insertion angle (35-65 deg) and tip depth (27-33 mm) are drawn per trial from
-    ``seed``; each trial has its own tissue seed.
+    ``seed``; each trial has its own tissue seed.  ``geometry="inplane"`` (default) enters
+    the needle through the skin 2-8 mm beyond the end of the array, as an in-plane
+    insertion must; ``"centred"`` centres the imaged shaft under the probe instead (for
+    steep needles the entry then lies under the array: physically impossible, and the
+    hardest case for rotation, whose axis is the probe's centre line).
     """
     if trials < 1:
         raise InputError("trials: need at least 1 trial per offset")
+    _check_geometry(geometry)
     rng = np.random.default_rng(seed)
+    # a separate stream, so that angles and depths do not depend on the geometry
+    gap_rng = np.random.default_rng([seed, 0x6A9])
     specs = []
     k = 0
     for axis, offsets in ((Axis.TRANSLATION, TRANSLATIONS_MM), (Axis.ROTATION, ROTATIONS_DEG)):
@@ -63,6 +95,7 @@ def trial_specs(
         for off in offsets:
             for sign in (1.0, -1.0):
                 for _ in range(trials):
+                    gap = float(gap_rng.uniform(*ENTRY_GAP_MM))
                     specs.append(
                         {
                             "id": k,
@@ -73,6 +106,7 @@ def trial_specs(
                             "overrides": {
                                 "insertion_angle_deg": round(float(rng.uniform(35, 65)), 2),
                                 "tip_depth_mm": round(float(rng.uniform(27, 33)), 2),
+                                **_placement(geometry, gap, preset),
                             },
                         }
                     )
@@ -86,13 +120,16 @@ def reference_configs(
     strategy: str = "flank",
     seed: int = 99_991,
     axes=("translation", "rotation"),
+    geometry: str = "inplane",
 ) -> dict[str, dict[str, Any]]:
     """Calibrate each axis once on a reference world (its own tissue seed).
 
     Like the paper, Kp and T come from attenuation curves measured beforehand, not on
     the trial's needle; ``e_max`` is left to the running maximum (each trial is a new
-    insertion whose peak energy is unknown).
+    insertion whose peak energy is unknown).  The reference needle has the default
+    angle and depth and, for ``geometry="inplane"``, enters 5 mm beyond the array.
     """
+    _check_geometry(geometry)
     from ._calibrate import calibrate
     from ._worlds import sim_world
 
@@ -100,7 +137,7 @@ def reference_configs(
     for axis in Axis:
         if axis.value not in axes:
             continue
-        w = sim_world(seed=seed, preset=preset)
+        w = sim_world(seed=seed, preset=preset, **_placement(geometry, 5.0, preset))
         cal = calibrate(w.robot, w.source, w.vibrator, axis=axis, config=RestoreConfig(axis=axis))
         cfg = cal.config.replace(e_max=None, strategy=strategy)
         out[axis.value] = {"config": cfg.to_dict(), "calibration": cal.summary()}
@@ -196,7 +233,8 @@ def format_table(result: dict[str, Any]) -> str:
     lines = []
     for axis, per in result["per_offset"].items():
         unit = PAPER_FIGURES[axis]["unit"]
-        lines.append(f"{axis} (SIMULATION, strategy {result['strategy']})")
+        geo = result.get("geometry", "centred")
+        lines.append(f"{axis} (SIMULATION, strategy {result['strategy']}, needle {geo})")
         lines.append(
             f"  {'offset':>9} {'mean':>6} {'std':>6} {'worst':>6} {'positions':>9} "
             f"{'frames':>7} {'sim s':>6} {'wall s':>6} {'visible':>7}"
@@ -268,8 +306,11 @@ def run_paper_benchmark(
     out: str | Path | None = "benchmarks/results/paper.json",
     log: Callable[[str], None] | None = None,
     axes=("translation", "rotation"),
+    geometry: str = "inplane",
 ) -> dict[str, Any]:
     """Run the protocol; write ``out`` (JSON) and a box plot next to it.
+
+    ``geometry`` places the needles (see :func:`trial_specs`).
 
     Returns
     -------
@@ -281,8 +322,9 @@ def run_paper_benchmark(
         raise InputError("workers: need at least 1")
     t0 = time.perf_counter()
     axes = tuple(Axis(a).value for a in axes)
-    configs = reference_configs(preset=preset, strategy=strategy, axes=axes)
-    specs = trial_specs(trials, seed=seed, preset=preset, axes=axes)
+    _check_geometry(geometry)
+    configs = reference_configs(preset=preset, strategy=strategy, axes=axes, geometry=geometry)
+    specs = trial_specs(trials, seed=seed, preset=preset, axes=axes, geometry=geometry)
     if log:
         log(f"benchmark paper: {len(specs)} restorations on {workers} worker(s)")
     results: list[dict[str, Any]] = []
@@ -305,6 +347,7 @@ def run_paper_benchmark(
         **summarize(results, trials),
         "strategy": strategy,
         "preset": preset,
+        "geometry": geometry,
         "paper": PAPER_FIGURES,
         "configs": configs,
         "trials": results,
