@@ -15,6 +15,7 @@ from vibalign.control import (
     Observation,
     Phase,
     RestoreConfig,
+    attenuation_peak,
     SafetyLimits,
     clip_move,
     flank_center,
@@ -277,6 +278,25 @@ def test_global_peak_averages_bumps():
     hist = [(x, GAUSS(x - 0.3) * (1 + 0.03 * rng.standard_normal())) for x in xs]
     assert global_peak(hist) == pytest.approx(0.3, abs=0.15)
     assert global_peak([(0.0, 1.0), (1.0, 0.5)]) is None
+
+
+def test_attenuation_peak_recovers_a_floored_peak_from_uneven_positions():
+    # a rotation-like landscape: 45 % floor, width 7 deg, peak at 1.2, sampled unevenly
+    def land(x):
+        return 0.45 + 0.55 * math.exp(-0.5 * ((x - 1.2) / 7.0) ** 2)
+
+    xs = [-10.0, -5.0, -2.5, 0.0, 2.5, 7.5, 12.5]
+    hist = [(x, land(x)) for x in xs]
+    assert attenuation_peak(hist, width=7.0) == pytest.approx(1.2, abs=1e-4)
+    # with 3 % multiplicative noise it stays close
+    rng = np.random.default_rng(0)
+    noisy = [(x, e * (1 + 0.03 * rng.standard_normal())) for x, e in hist]
+    assert attenuation_peak(noisy, width=7.0) == pytest.approx(1.2, abs=0.6)
+    # too few points, a peak beyond the visited positions, a bad width: no estimate
+    assert attenuation_peak(hist[:3], width=7.0) is None
+    rising = [(x, land(x - 30.0)) for x in xs]
+    assert attenuation_peak(rising, width=7.0) is None
+    assert attenuation_peak(hist, width=0.0) is None
 
 
 def test_flank_strategy_without_calibrated_width():

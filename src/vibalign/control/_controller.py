@@ -21,6 +21,7 @@ __all__ = [
     "ControllerState",
     "Observation",
     "Phase",
+    "attenuation_peak",
     "flank_center",
     "global_peak",
     "initial_state",
@@ -197,6 +198,49 @@ def global_peak(history, *, fraction: float = 0.5) -> float | None:
     if not (x[keep].min() <= v <= x[keep].max()):
         return None
     return v
+
+
+def attenuation_peak(history, *, width: float) -> float | None:
+    """Centre of the attenuation curve ``floor + A exp(-(x - c)^2 / (2 width^2))`` fitted
+    to visited ``(position, energy)`` pairs, the width held at ``width``.
+
+    The same model as the calibration (:func:`vibalign.control.attenuation_model`): with
+    the width known, floor, amplitude and centre are fitted by least squares
+    (scipy.optimize.curve_fit).  Unlike a parabola in log-energy it models the energy
+    floor, which rotation landscapes have high (40-60 % of the peak).  ``None`` with
+    fewer than 4 distinct positions, when the fit fails, or when the centre lands on
+    the edge of the positions (an extrapolation, not an estimate).
+    """
+    import warnings
+
+    import numpy as np
+    from scipy.optimize import OptimizeWarning, curve_fit
+
+    xs, es = _merged(history)
+    x = np.asarray(xs, float)
+    e = np.asarray(es, float)
+    if x.size < 4 or not (width > 0) or e.max() <= 0:
+        return None
+    lo, hi = float(x.min()), float(x.max())
+
+    def model(v, floor, amplitude, centre):
+        return floor + amplitude * np.exp(-0.5 * ((v - centre) / width) ** 2)
+
+    i = int(np.argmax(e))
+    p0 = [0.8 * float(e.min()), float(e.max() - 0.8 * e.min()), float(x[i])]
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", OptimizeWarning)
+            popt, _ = curve_fit(
+                model, x, e, p0=p0, bounds=([0.0, 0.0, lo], [np.inf, np.inf, hi]), maxfev=2000
+            )
+    except (RuntimeError, ValueError):
+        return None
+    c = float(popt[2])
+    edge = 1e-3 * max(hi - lo, 1e-12)
+    if not (lo + edge < c < hi - edge) or popt[1] <= 0:
+        return None
+    return c
 
 
 def peak_estimate(history, *, e_low: float = 0.0, margin: float = 0.0) -> float | None:
@@ -435,9 +479,13 @@ def _flank_step(base, state, obs, history, center: float, refinements: int):
         new = dataclasses.replace(base, phase=Phase.REFINE, center=center, refinements=refinements)
         return new, Command(move=target - p, note="flank")
     lo, hi = min(found)[0], max(found)[0]
-    c = global_peak(_basin(history, _margin(base)))
+    basin = _basin(history, _margin(base))
+    width = _width(cfg, history)
+    c = attenuation_peak(basin, width=width)
     if c is None or not (lo <= c <= hi):
-        c = flank_center(found, width=_width(cfg, history))
+        c = global_peak(basin)
+    if c is None or not (lo <= c <= hi):
+        c = flank_center(found, width=width)
     if refinements + 1 >= cfg.refine_iterations or abs(c - center) < cfg.min_step:
         return _done(state, obs, history, "converged", c - p, "to centre")
     return _flank_step(base, state, obs, history, c, refinements + 1)
