@@ -66,6 +66,7 @@ def make_world(seed: int, density: float = DENSITY, *, matched: bool = True) -> 
         depth_range_mm=DEPTH_MM,
         insertion_angle_deg=20.0,
         tip_depth_mm=31.0,
+        entry_lateral_mm=None,  # the imaged shaft centred, as in the validated scene
         scatterer_density_per_mm3=density,
         elevation_extent_mm=ELEV_MM,
         n_nodes=3,

@@ -29,14 +29,14 @@ def test_trial_specs_cover_the_protocol_both_signs():
         assert 35 <= o["insertion_angle_deg"] <= 65 and 27 <= o["tip_depth_mm"] <= 33
 
 
-def test_inplane_needles_enter_beside_the_array_centred_ones_do_not_set_it():
+def test_inplane_needles_enter_beside_the_array_centred_ones_are_centred():
     inplane = trial_specs(2, geometry="inplane")
     centred = trial_specs(2, geometry="centred")
     half_width = 20.0  # default preset: 40 mm wide
     for a, b in zip(inplane, centred, strict=True):
         entry = a["overrides"]["entry_lateral_mm"]
         assert -half_width - ENTRY_GAP_MM[1] <= entry <= -half_width - ENTRY_GAP_MM[0]
-        assert "entry_lateral_mm" not in b["overrides"]
+        assert b["overrides"]["entry_lateral_mm"] is None  # preset placement overridden
         # same angles, depths and tissues: only the placement differs
         for k in ("insertion_angle_deg", "tip_depth_mm"):
             assert a["overrides"][k] == b["overrides"][k]

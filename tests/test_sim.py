@@ -52,7 +52,6 @@ def world():
         (ImagingConfig, {"fs": 0.0}, "fs"),
         (ImagingConfig, {"shape": (32, 32)}, "too coarse"),
         (NuisanceConfig, {"breathing_amplitude_mm": 5.0}, "breathing_amplitude_mm"),
-        (SceneConfig, {"tip_lateral_mm": 1.0, "entry_lateral_mm": -25.0}, "not both"),
         (SceneConfig, {"entry_lateral_mm": float("inf")}, "entry_lateral_mm"),
     ],
 )
@@ -72,7 +71,7 @@ def test_needle_placement_entry_tip_or_centred(angle):
     np.testing.assert_allclose(n.tip + s * n.direction, [-25.0, 0.0, 0.0], atol=1e-9)
     assert n.tip[0] == pytest.approx(-25.0 + 30.0 / math.tan(a))
     # an explicit tip wins; with neither, the imaged part (5 mm to the tip) is centred
-    assert make_needle(SceneConfig(tip_lateral_mm=3.0), im).tip[0] == 3.0
+    assert make_needle(SceneConfig(tip_lateral_mm=3.0, entry_lateral_mm=-25.0), im).tip[0] == 3.0
     c = make_needle(SceneConfig(insertion_angle_deg=angle), im)
     x_top = c.tip[0] - (c.tip[2] - im.depth_range_mm[0]) / math.tan(a)
     assert x_top == pytest.approx(-c.tip[0])

@@ -52,7 +52,7 @@ ENTRY_GAP_MM = (2.0, 8.0)
 def _placement(geometry: str, gap_mm: float, preset: str) -> dict[str, float]:
     """Simulator overrides that place the needle for ``geometry``."""
     if geometry == "centred":
-        return {}
+        return {"entry_lateral_mm": None}
     from ..sim._config import PRESETS, ImagingConfig
 
     width = float(PRESETS[preset]["imaging"].get("width_mm", ImagingConfig().width_mm))

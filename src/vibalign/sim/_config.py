@@ -78,8 +78,8 @@ class SceneConfig(_Base):
     tip_lateral_mm : float or None
         Lateral position of the tip.
     entry_lateral_mm : float or None
-        Lateral position where the shaft crosses the skin (depth 0), used when
-        ``tip_lateral_mm`` is None.  An in-plane insertion enters beside the probe's end,
+        Lateral position where the shaft crosses the skin (depth 0); ``tip_lateral_mm``,
+        when given, wins.  The default preset enters 5 mm beyond the array's end (-25).  An in-plane insertion enters beside the probe's end,
         ``entry_lateral_mm <= -width_mm / 2`` (the needle comes from the -x side).  With
         both None the imaged part of the shaft is centred laterally, which puts the skin
         entry under the array for steep needles: the hardest case for rotation, since the
@@ -185,11 +185,6 @@ class SceneConfig(_Base):
             _finite(self, ["tip_lateral_mm"])
         if self.entry_lateral_mm is not None:
             _finite(self, ["entry_lateral_mm"])
-            _check(
-                self.tip_lateral_mm is None,
-                c + "entry_lateral_mm",
-                "give tip_lateral_mm or entry_lateral_mm, not both",
-            )
         _check(-20.0 <= self.needle_echo_db <= 60.0, c + "needle_echo_db", "use -20..60 dB")
         _check(
             self.needle_reflector_density_per_mm2 > 0,
@@ -500,12 +495,19 @@ class RobotConfig(_Base):
                 _check(getattr(self, n) > 0, c + n, "must be > 0")
 
 
-# Presets: field overrides per group.  "small" keeps the physics (density, PSF, beam,
-# needle, shear field) and shrinks the field of view to 20 x 16 mm around the needle so
-# closed-loop tests are cheap; its shallower needle (30 deg) spans the narrower image
+# Presets: field overrides per group.  "default": the needle enters the skin 5 mm beyond
+# the end of the 40 mm array, as an in-plane insertion must (a centred shaft would enter
+# under the array).  "small" keeps the physics (density, PSF, beam, needle, shear field)
+# and shrinks the field of view to 20 x 16 mm around the needle so closed-loop tests are
+# cheap; its shallower needle (30 deg) is centred and spans the narrower image
 # laterally, so rotations still sweep it out of the plane.
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
-    "default": {"scene": {}, "imaging": {}, "nuisance": {}, "robot": {}},
+    "default": {
+        "scene": {"entry_lateral_mm": -25.0},
+        "imaging": {},
+        "nuisance": {},
+        "robot": {},
+    },
     "small": {
         "scene": {"insertion_angle_deg": 30.0},
         "imaging": {"shape": (96, 96), "width_mm": 20.0, "depth_range_mm": (22.0, 38.0)},
