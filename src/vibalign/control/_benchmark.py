@@ -89,9 +89,8 @@ def trial_specs(
     gap_rng = np.random.default_rng([seed, 0x6A9])
     specs = []
     k = 0
+    # every trial is drawn, then filtered: a one-axis run repeats the full run's trials
     for axis, offsets in ((Axis.TRANSLATION, TRANSLATIONS_MM), (Axis.ROTATION, ROTATIONS_DEG)):
-        if axis.value not in axes:
-            continue
         for off in offsets:
             for sign in (1.0, -1.0):
                 for _ in range(trials):
@@ -111,7 +110,7 @@ def trial_specs(
                         }
                     )
                     k += 1
-    return specs
+    return [s for s in specs if s["axis"] in axes]
 
 
 def reference_configs(

@@ -129,7 +129,9 @@ def derive_gains(fit: dict[str, float], repeat_energies, *, axis: Axis) -> dict[
     unit of normalised energy), so that ``Kp * dE`` after a step is about that step
     where the curve is steepest, and smaller near the peak.  ``T`` is three standard
     deviations of a difference of two windows, ``3 * sqrt(2) * std(E) / E_max``,
-    bounded to [0.01, 0.2].
+    bounded to [0.01, 0.2].  The flank distance of strategy "flank" is the width: one
+    standard deviation from the peak is where the curve is steepest, so a flank energy
+    there says most about where the centre is.
     """
     e_max = fit["floor"] + fit["amplitude"]
     width = fit["width"]
@@ -138,7 +140,7 @@ def derive_gains(fit: dict[str, float], repeat_energies, *, axis: Axis) -> dict[
     rep = np.asarray(repeat_energies, dtype=float)
     std = float(np.std(rep, ddof=1)) if rep.size > 1 else 0.0
     threshold = min(max(3.0 * math.sqrt(2.0) * std / e_max, 0.01), 0.2)
-    out = {"e_max": e_max, "threshold": threshold, "width": width}
+    out = {"e_max": e_max, "threshold": threshold, "width": width, "flank": width}
     if kp is not None and math.isfinite(kp):
         out["kp"] = kp
     return out
@@ -169,8 +171,8 @@ def calibrate(
     repeats : int
         Windows taken at the start pose for the repeatability of E (>= 2).
     config : RestoreConfig or None
-        Base configuration (window, band, limits...); its ``kp``, ``e_max`` and
-        ``threshold`` are replaced.
+        Base configuration (window, band, limits...); its ``kp``, ``e_max``,
+        ``threshold``, ``width`` and ``flank`` are replaced.
     sleep : callable
         Settle wait after each move.
     return_to_start : bool
@@ -236,6 +238,10 @@ def calibrate(
     gains = derive_gains(fit, rep, axis=axis)
     kp = gains.get("kp", base.kp)
     result_cfg = base.replace(
-        kp=kp, e_max=gains["e_max"], threshold=gains["threshold"], width=gains["width"]
+        kp=kp,
+        e_max=gains["e_max"],
+        threshold=gains["threshold"],
+        width=gains["width"],
+        flank=gains["flank"],
     )
     return CalibrationResult(config=result_cfg, offsets=x, energies=e, repeat_energies=rep, fit=fit)
