@@ -79,11 +79,12 @@ class SceneConfig(_Base):
         Lateral position of the tip.
     entry_lateral_mm : float or None
         Lateral position where the shaft crosses the skin (depth 0); ``tip_lateral_mm``,
-        when given, wins.  The default preset enters 5 mm beyond the array's end (-25).  An in-plane insertion enters beside the probe's end,
-        ``entry_lateral_mm <= -width_mm / 2`` (the needle comes from the -x side).  With
-        both None the imaged part of the shaft is centred laterally, which puts the skin
-        entry under the array for steep needles: the hardest case for rotation, since the
-        shaft then lies close to the probe's centre line that rotations turn about.
+        when given, wins.  An in-plane insertion enters beside the probe's end,
+        ``entry_lateral_mm <= -width_mm / 2`` (the needle comes from the -x side); the
+        default preset enters 5 mm beyond it (-25 mm).  With both None the imaged part
+        of the shaft is centred laterally, which puts the skin entry under the array for
+        steep needles: the hardest case for rotation, since the shaft then lies close to
+        the probe's centre line that rotations turn about.
     needle_echo_db : float
         Needle echo RMS above the speckle RMS when in plane (a specular steel surface is
         ~30 dB above soft-tissue speckle).
