@@ -20,6 +20,7 @@ def main() -> None:
     ap.add_argument("--preset", default="default")
     ap.add_argument("--out", default="benchmarks/results/paper.json")
     ap.add_argument("--axis", action="append", choices=["translation", "rotation"])
+    ap.add_argument("--geometry", default="inplane", choices=["inplane", "centred"])
     args = ap.parse_args()
     result = run_paper_benchmark(
         trials=args.trials,
@@ -29,6 +30,7 @@ def main() -> None:
         out=args.out,
         log=lambda m: print(m, flush=True),
         axes=tuple(args.axis or ("translation", "rotation")),
+        geometry=args.geometry,
     )
     print(format_table(result))
     print(f"results: {args.out}  ({result['wall_s']:.0f} s)")

@@ -50,12 +50,42 @@ def tables(result: dict) -> str:
     return "\n".join(out)
 
 
+ANGLE_BINS = ((35, 45), (45, 55), (55, 65))
+
+
+def by_angle(result: dict) -> str:
+    """Mean / worst final error per insertion-angle bin (steeper needles lie closer to
+    the probe's centre line, the axis of rotation)."""
+    rows = result["trials"]
+    head = " | ".join(f"{lo}-{hi} deg" for lo, hi in ANGLE_BINS)
+    out = [f"| axis | {head} |", "|---|" + "---|" * len(ANGLE_BINS)]
+    for axis, (unit, *_paper) in PAPER.items():
+        mine = [r for r in rows if r["axis"] == axis]
+        if not mine:
+            continue
+        cells = []
+        for lo, hi in ANGLE_BINS:
+            grp = [r for r in mine if lo <= r["overrides"]["insertion_angle_deg"] < hi]
+            if grp:
+                s = _stats(grp)
+                cells.append(f"{s['mean']:.3f} (worst {s['worst']:.3f}, n {s['n']})")
+            else:
+                cells.append("-")
+        out.append(f"| {axis} ({unit}) | " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("json", nargs="?", default="benchmarks/results/paper.json")
     args = ap.parse_args()
     with open(args.json, encoding="utf-8") as f:
-        print(tables(json.load(f)))
+        result = json.load(f)
+    print(tables(result))
+    print()
+    print("Final error by insertion angle (mean, worst, runs):")
+    print()
+    print(by_angle(result))
 
 
 if __name__ == "__main__":

@@ -24,17 +24,28 @@ def test_sim_restores_a_3_mm_translation(offset, seed):
     assert np.all(np.abs(session.commands[:, 1]) <= 2.0 + 1e-9)
 
 
+@pytest.fixture(scope="module")
+def rotation_config():
+    """Gains calibrated on a reference tissue (seed 99991), as the benchmark does: a
+    restoration does not know the trial's needle beforehand."""
+    from vibalign.control._benchmark import reference_configs
+
+    cfg = reference_configs(axes=("rotation",))["rotation"]["config"]
+    return RestoreConfig.from_dict(cfg)
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize(("offset", "seed"), [(12.5, 2), (-12.5, 0)])
-def test_sim_restores_a_12_5_deg_rotation_within_1_deg(offset, seed):
-    # Default preset (256 x 256 px, 40 x 40 mm, needle at 50 deg): its rotation landscape
-    # has a clear peak, unlike the small preset's.  Default (uncalibrated) gains; the
-    # controller sees only energies and measured positions.  For some seeds and steep
-    # insertion angles the simulated energy maximum itself lies 1-2 deg from the true
-    # plane (docs/algorithm.md); these two seeds end 0.56 and 0.37 deg from it.
-    cfg = RestoreConfig(axis="rotation")
+@pytest.mark.parametrize(("offset", "seed"), [(12.5, 0), (-12.5, 1)])
+def test_sim_restores_a_12_5_deg_rotation_within_1_deg(offset, seed, rotation_config):
+    # Default preset (256 x 256 px, 40 x 40 mm, needle at 50 deg entering the skin 5 mm
+    # beyond the array); the controller sees only energies and measured positions.
     res = run_case(
-        "rotation", offset, seed=seed, preset="default", config=cfg, calibrate_first=False
+        "rotation",
+        offset,
+        seed=seed,
+        preset="default",
+        config=rotation_config,
+        calibrate_first=False,
     )
     session = res["session"]
     assert res["initial_error"] == pytest.approx(offset)

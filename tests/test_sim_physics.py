@@ -97,3 +97,19 @@ def test_energy_falls_more_slowly_with_rotation():
     ratio = r[-1] / r[0]
     assert 0.5 <= ratio <= 0.8, ratio
     assert ratio > np.mean(trans3)  # slower than translation (E(3 mm)/E(0))
+
+
+@pytest.mark.slow
+def test_rotation_falls_faster_when_the_shaft_lies_away_from_the_probe_centre_line():
+    # Rotation turns the plane about the probe's centre line: a shaft point at lateral
+    # distance x leaves the plane by x sin(angle).  A steep needle entering beside the
+    # probe (in-plane insertion) lies far from that line; the same needle centred under
+    # the probe lies on it, and its energy hardly changes with rotation.
+    falls = {}
+    for entry in (-25.0, None):
+        w = SimWorld.create(seed=3, insertion_angle_deg=60.0, entry_lateral_mm=entry)
+        e0 = _energy(w)[0]
+        w.misalign(rotation_deg=7.5)
+        falls[entry] = 1.0 - _energy(w)[0] / e0
+    assert falls[-25.0] > 0.2
+    assert falls[-25.0] > 2.0 * falls[None], falls
