@@ -214,6 +214,9 @@ def test_config_validation_names_the_field():
         SafetyLimits(max_step_mm=0)
     with pytest.raises(ConfigError, match=r"^low_energy_fraction:"):
         RestoreConfig(low_energy_fraction=1.5)
+    for bad in (0.5, -0.01):
+        with pytest.raises(ConfigError, match=r"^trim:"):
+            RestoreConfig(trim=bad)
     with pytest.raises(ConfigError, match=r"^bogus: unknown setting"):
         RestoreConfig.from_dict({"bogus": 1})
 
@@ -221,7 +224,7 @@ def test_config_validation_names_the_field():
 def test_axis_defaults_and_roundtrip(tmp_path):
     r = RestoreConfig(axis="rotation")
     assert r.probe_step == 2.5 and r.max_step == 5.0
-    cfg = RestoreConfig(axis="rotation", kp=7.0, e_max=3.5, roi=(1, 2, 10, 20))
+    cfg = RestoreConfig(axis="rotation", kp=7.0, e_max=3.5, roi=(1, 2, 10, 20), trim=0.01)
     assert RestoreConfig.from_dict(cfg.to_dict()) == cfg
     path = cfg.to_toml(tmp_path / "c.toml", comment="calibrated\nby test")
     assert path.read_text().startswith("# calibrated")

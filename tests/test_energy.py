@@ -154,6 +154,24 @@ def test_metric_bad_roi(roi, match):
         energy_metric(np.ones((3, 4)), roi=roi)
 
 
+def test_metric_trim_leaves_out_the_most_energetic_pixels():
+    rng = np.random.default_rng(0)
+    heat = rng.permutation(np.arange(200.0)).reshape(10, 20)
+    assert energy_metric(heat, trim=0.0) == pytest.approx(heat.mean())
+    assert energy_metric(heat, trim=0.01) == pytest.approx(np.arange(198.0).mean())
+    assert energy_metric(heat, trim=0.1) == pytest.approx(np.arange(180.0).mean())
+    # inside a region: its own top pixels
+    sub = heat[2:5, 3:8].ravel()
+    expected = np.sort(sub)[: sub.size - 2].mean()
+    assert energy_metric(heat, roi=(3, 2, 5, 3), trim=0.1) == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("trim", [-0.1, 0.5, float("nan"), "a"])
+def test_metric_bad_trim(trim):
+    with pytest.raises(InputError, match="trim"):
+        energy_metric(np.ones((3, 4)), trim=trim)
+
+
 def test_metric_bad_heatmap():
     with pytest.raises(InputError, match=r"\(H, W\)"):
         energy_metric(np.ones(5))

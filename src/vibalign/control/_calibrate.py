@@ -203,7 +203,7 @@ def calibrate(
     def measure() -> float:
         batch = source.acquire(base.window_frames)
         heat = bandpass_energy(batch.frames, fs=batch.fs, band=base.band)
-        return energy_metric(heat, roi=base.roi)
+        return energy_metric(heat, roi=base.roi, trim=base.trim)
 
     def go_to(target: float) -> None:
         for _ in range(50):

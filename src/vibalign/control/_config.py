@@ -184,6 +184,9 @@ class RestoreConfig:
         Used when :func:`restore` has to start the vibrator.
     roi : (4,) tuple of int or None
         ``(x, y, w, h)`` pixels for the energy metric; ``None`` = whole image.
+    trim : float
+        Fraction of the most energetic pixels left out of the energy metric
+        (:func:`vibalign.energy.energy_metric`); 0 = the paper's E_avg.
     limits : SafetyLimits
     """
 
@@ -210,6 +213,7 @@ class RestoreConfig:
     vibration_hz: float = 2.0
     vibration_amplitude_deg: float = 10.0
     roi: tuple[int, int, int, int] | None = None
+    trim: float = 0.0
     limits: SafetyLimits = field(default_factory=SafetyLimits)
 
     def __post_init__(self) -> None:
@@ -253,6 +257,10 @@ class RestoreConfig:
             "vibration_amplitude_deg",
             _positive("vibration_amplitude_deg", self.vibration_amplitude_deg),
         )
+        trim = _positive("trim", self.trim, allow_zero=True)
+        if trim >= 0.5:
+            raise ConfigError(f"trim: expected a fraction in [0, 0.5), got {trim}")
+        s(self, "trim", trim)
         if self.roi is not None:
             try:
                 roi = tuple(int(v) for v in self.roi)

@@ -203,7 +203,7 @@ def restore(
             pose = robot.pose()
             position = axis_position(pose, start_pose, axis)
             heatmap = bandpass_energy(batch.frames, fs=batch.fs, band=config.band)
-            energy = energy_metric(heatmap, roi=config.roi)
+            energy = energy_metric(heatmap, roi=config.roi, trim=config.trim)
             floor = noise_floor(
                 batch.frames,
                 fs=batch.fs,

@@ -370,7 +370,7 @@ def validate_roi(roi, shape: tuple[int, int], *, name: str = "roi") -> tuple[int
     return x, y, w, h
 
 
-def energy_metric(heatmap, *, roi: Sequence[int] | None = None) -> float:
+def energy_metric(heatmap, *, roi: Sequence[int] | None = None, trim: float = 0.0) -> float:
     """E_avg of eq. 3: the mean energy per pixel of a heatmap.
 
     Parameters
@@ -380,6 +380,11 @@ def energy_metric(heatmap, *, roi: Sequence[int] | None = None) -> float:
     roi : (4,) tuple of int, optional
         ``(x, y, w, h)`` in pixels (column, row, width, height): average only over this
         region, e.g. the ultrasound sector of a captured scanner screen.
+    trim : float
+        Fraction of the most energetic pixels left out of the mean, in [0, 0.5).  The
+        default 0 is the paper's E_avg.  A few bright speckle spots carry much of the
+        energy of a heatmap; leaving the top 1 % out makes the metric vary less with the
+        speckle at a pose (``benchmarks/rotation_landscape.py``).
 
     Returns
     -------
@@ -388,10 +393,21 @@ def energy_metric(heatmap, *, roi: Sequence[int] | None = None) -> float:
     h = np.asarray(heatmap, dtype=np.float64)
     if h.ndim != 2 or h.size == 0:
         raise InputError(f"heatmap must be a non-empty (H, W) array, got shape {h.shape}")
+    try:
+        trim = float(trim)
+    except (TypeError, ValueError):
+        trim = math.nan
+    if not 0.0 <= trim < 0.5:
+        raise InputError(f"trim: expected a fraction in [0, 0.5), got {trim!r}")
     if roi is not None:
         x, y, w, hh = validate_roi(roi, h.shape)
         h = h[y : y + hh, x : x + w]
-    return float(h.mean())
+    if trim == 0.0:
+        return float(h.mean())
+    flat = h.ravel()
+    keep = max(flat.size - round(trim * flat.size), 1)
+    # the `keep` smallest values, in linear time
+    return float(np.partition(flat, keep - 1)[:keep].mean())
 
 
 def frame_interval_jitter(timestamps) -> float:
