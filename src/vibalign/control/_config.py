@@ -186,7 +186,10 @@ class RestoreConfig:
         ``(x, y, w, h)`` pixels for the energy metric; ``None`` = whole image.
     trim : float
         Fraction of the most energetic pixels left out of the energy metric
-        (:func:`vibalign.energy.energy_metric`); 0 = the paper's E_avg.
+        (:func:`vibalign.energy.energy_metric`); 0 = the paper's E_avg, recommended.
+        Measured on the paper benchmark in simulation, 0.01 brought the peak closer at
+        small offsets but lost the needle from 2.5-3 mm and 10-12.5 deg (far from the
+        plane the few energetic pixels *are* the signal): see docs/results.md.
     limits : SafetyLimits
     """
 

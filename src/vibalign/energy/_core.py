@@ -384,7 +384,8 @@ def energy_metric(heatmap, *, roi: Sequence[int] | None = None, trim: float = 0.
         Fraction of the most energetic pixels left out of the mean, in [0, 0.5).  The
         default 0 is the paper's E_avg.  A few bright speckle spots carry much of the
         energy of a heatmap; leaving the top 1 % out makes the metric vary less with the
-        speckle at a pose (``benchmarks/rotation_landscape.py``).
+        speckle at a pose (``benchmarks/rotation_landscape.py``), but far from the needle
+        plane those few pixels are the signal.
 
     Returns
     -------
