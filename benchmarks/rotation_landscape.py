@@ -7,7 +7,10 @@ array) -- sweep the rotation over -5..5 deg in 0.25-deg steps, one 60-frame wind
 angle, and fit the image-mean energy (a parabola in log E over the whole sweep): where is
 its peak (against the true plane, 0), and how much does it fall at +-3 and +-5 deg?
 Rotation turns the image plane about the probe's centre line, so the lever arm is the
-lateral distance of the imaged shaft from it.
+lateral distance of the imaged shaft from it.  Two robust pixel statistics are fitted
+alongside the paper's mean energy, to see whether a different metric would put the peak
+closer to the true plane: the mean band amplitude ``sqrt(E)`` and the mean of the pixels
+below the 99th percentile.
 
     python benchmarks/rotation_landscape.py --worlds 6 --workers 2
 
@@ -44,16 +47,19 @@ def sweep(job):
     w = SimWorld.create(
         seed=5000 + k, insertion_angle_deg=angle, tip_depth_mm=depth, entry_lateral_mm=entry
     )
-    energies = []
+    energies, variants = [], {"amplitude": [], "trimmed": []}
     for th in THETAS:
         w.misalign(rotation_deg=float(th))
         b = w.acquire(60)
-        energies.append(energy_metric(bandpass_energy(b.frames, fs=b.fs)))
+        heat = bandpass_energy(b.frames, fs=b.fs)
+        energies.append(energy_metric(heat))
+        variants["amplitude"].append(float(np.sqrt(heat).mean()))
+        variants["trimmed"].append(float(heat[heat <= np.quantile(heat, 0.99)].mean()))
     e = np.asarray(energies)
     i0 = int(np.argmin(np.abs(THETAS)))
 
-    def fall(at: float) -> float:
-        return float(1.0 - 0.5 * (e[THETAS == -at][0] + e[THETAS == at][0]) / e[i0])
+    def fall(at: float, v=e) -> float:
+        return float(1.0 - 0.5 * (v[THETAS == -at][0] + v[THETAS == at][0]) / v[i0])
 
     # lateral distance of the imaged shaft from the rotation axis (rms over the image)
     x_tip = float(w.needle.tip[0])
@@ -72,6 +78,14 @@ def sweep(job):
         "fall_at_3deg": fall(3.0),
         "fall_at_5deg": fall(5.0),
         "energies": e.tolist(),
+        "variants": {
+            name: {
+                "peak_fit_deg": _log_parabola_peak(THETAS, np.asarray(v)),
+                "fall_at_5deg": fall(5.0, np.asarray(v)),
+                "values": v,
+            }
+            for name, v in variants.items()
+        },
     }
 
 
@@ -120,6 +134,15 @@ def main() -> None:
             "peak_argmax_abs_mean_deg": float(arg.mean()),
             "peak_argmax_abs_worst_deg": float(arg.max()),
         }
+        for name in ("amplitude", "trimmed"):
+            vf = np.abs([r["variants"][name]["peak_fit_deg"] for r in sel])
+            summary[placement][name] = {
+                "peak_fit_abs_mean_deg": float(np.nanmean(vf)) if np.isfinite(vf).any() else None,
+                "peak_fit_abs_worst_deg": float(np.nanmax(vf)) if np.isfinite(vf).any() else None,
+                "fall_at_5deg_mean": float(
+                    np.mean([r["variants"][name]["fall_at_5deg"] for r in sel])
+                ),
+            }
         s = summary[placement]
         fit_txt = (
             f"{s['peak_fit_abs_mean_deg']:.2f} deg (worst {s['peak_fit_abs_worst_deg']:.2f})"
@@ -132,6 +155,14 @@ def main() -> None:
             f"fit {fit_txt}, {s['peak_fit_not_concave']} not concave; argmax "
             f"{s['peak_argmax_abs_mean_deg']:.2f} deg (worst {s['peak_argmax_abs_worst_deg']:.2f})"
         )
+        for name in ("amplitude", "trimmed"):
+            v = s[name]
+            if v["peak_fit_abs_mean_deg"] is not None:
+                print(
+                    f"  {name}: |peak| fit {v['peak_fit_abs_mean_deg']:.2f} deg (worst "
+                    f"{v['peak_fit_abs_worst_deg']:.2f}), falls {100 * v['fall_at_5deg_mean']:.1f} "
+                    "% at +-5 deg"
+                )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     result = {
