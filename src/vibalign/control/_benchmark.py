@@ -49,7 +49,7 @@ GEOMETRIES = ("inplane", "centred")
 ENTRY_GAP_MM = (2.0, 8.0)
 
 
-def _placement(geometry: str, gap_mm: float, preset: str) -> dict[str, float]:
+def _placement(geometry: str, gap_mm: float, preset: str) -> dict[str, float | None]:
     """Simulator overrides that place the needle for ``geometry``."""
     if geometry == "centred":
         return {"entry_lateral_mm": None}
