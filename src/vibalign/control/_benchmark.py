@@ -321,7 +321,6 @@ def run_paper_benchmark(
         raise InputError("workers: need at least 1")
     t0 = time.perf_counter()
     axes = tuple(Axis(a).value for a in axes)
-    _check_geometry(geometry)
     configs = reference_configs(preset=preset, strategy=strategy, axes=axes, geometry=geometry)
     specs = trial_specs(trials, seed=seed, preset=preset, axes=axes, geometry=geometry)
     if log:

@@ -216,6 +216,8 @@ def attenuation_peak(history, *, width: float) -> float | None:
     import numpy as np
     from scipy.optimize import OptimizeWarning, curve_fit
 
+    from ._calibrate import attenuation_model  # lazily: _calibrate imports the loop
+
     xs, es = _merged(history)
     x = np.asarray(xs, float)
     e = np.asarray(es, float)
@@ -224,7 +226,7 @@ def attenuation_peak(history, *, width: float) -> float | None:
     lo, hi = float(x.min()), float(x.max())
 
     def model(v, floor, amplitude, centre):
-        return floor + amplitude * np.exp(-0.5 * ((v - centre) / width) ** 2)
+        return attenuation_model(v, floor, amplitude, centre, width)
 
     i = int(np.argmax(e))
     p0 = [0.8 * float(e.min()), float(e.max() - 0.8 * e.min()), float(x[i])]
