@@ -17,6 +17,7 @@ import numpy as np
 
 from .._errors import DeviceError, FrameTimeoutError, InputError, SourceEndedError
 from .._types import FrameBatch
+from ._roi import RoiFrames, parse_roi
 from .base import FrameSource
 
 __all__ = ["CaptureFrameSource", "count_dropped"]
@@ -70,7 +71,7 @@ def _parse_device(device) -> int | str:
     return text
 
 
-class CaptureFrameSource(FrameSource):
+class CaptureFrameSource(RoiFrames, FrameSource):
     """Frames from ``cv2.VideoCapture``: device index, ``/dev/videoN`` path or video file.
 
     Frames are always delivered as grey levels (colour converted with OpenCV's BT.601
@@ -154,13 +155,9 @@ class CaptureFrameSource(FrameSource):
             size = tuple(int(v) for v in size)
             if len(size) != 2 or min(size) <= 0:
                 raise InputError(f"size must be (width, height) in pixels, got {size!r}")
-        if roi is not None:
-            roi = tuple(int(v) for v in roi)
-            if len(roi) != 4 or roi[0] < 0 or roi[1] < 0 or roi[2] <= 0 or roi[3] <= 0:
-                raise InputError(f"roi must be (x, y, w, h) with w, h > 0, got {roi!r}")
         self.size = size
         self.requested_fps = None if fps is None else float(fps)
-        self.roi = roi
+        self.roi = parse_roi(roi)
         self.timestamps = timestamps
         self.timeout_s = float(timeout_s)
         self.duplicate_tol = float(duplicate_tol)
@@ -226,14 +223,7 @@ class CaptureFrameSource(FrameSource):
                 self._ts_mode = "driver" if (self.is_file or ts_driver > 0) else "clock"
             else:
                 self._ts_mode = self.timestamps
-            if self.roi is not None:
-                x, y, w, h = self.roi
-                hh, ww = self._full_shape
-                if x + w > ww or y + h > hh:
-                    raise InputError(
-                        f"roi {self.roi} reaches outside the {ww}x{hh} (width x height) frame: "
-                        "pick one inside it (vibalign roi DEVICE prints the size)"
-                    )
+            self._check_roi_fits("frame", "vibalign roi DEVICE prints the size")
             self._pending = (raw, ts_driver, time.monotonic())
         except BaseException:
             self.close()
@@ -259,18 +249,6 @@ class CaptureFrameSource(FrameSource):
     def fs(self) -> float:
         """Nominal frame rate (Hz): requested, or reported by the device/file."""
         return self._fs
-
-    @property
-    def frame_shape(self) -> tuple[int, int]:
-        """``(H, W)`` of the delivered frames (the ROI's size when one is set)."""
-        if self.roi is not None:
-            return (self.roi[3], self.roi[2])
-        return self._full_shape
-
-    @property
-    def full_shape(self) -> tuple[int, int]:
-        """``(H, W)`` of the frames as the device delivers them, before the ROI."""
-        return self._full_shape
 
     @property
     def stats(self) -> dict[str, Any]:
@@ -382,10 +360,7 @@ class CaptureFrameSource(FrameSource):
         return np.asarray(img), ts
 
     def _process(self, raw: np.ndarray) -> np.ndarray:
-        img = raw
-        if self.roi is not None:
-            x, y, w, h = self.roi
-            img = img[y : y + h, x : x + w]
+        img = self._crop(raw)
         if img.ndim == 3 and img.shape[2] == 1:
             img = img[..., 0]
         elif img.ndim == 3:

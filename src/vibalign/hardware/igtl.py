@@ -32,6 +32,7 @@ import numpy as np
 
 from .._errors import DeviceError, FrameTimeoutError, InputError
 from .._types import FrameBatch, Pose
+from ._roi import RoiFrames, parse_roi
 from .base import FrameSource
 from .capture import count_dropped
 
@@ -123,7 +124,7 @@ def _grey(img: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
-class IgtlFrameSource(FrameSource):
+class IgtlFrameSource(RoiFrames, FrameSource):
     """B-mode frames from OpenIGTLink IMAGE messages (a PLUS Server, a scanner, any sender).
 
     Every IMAGE message of the chosen device is delivered, in the order it arrived (a
@@ -187,15 +188,11 @@ class IgtlFrameSource(FrameSource):
             raise InputError(f"timeout_s must be a positive number of seconds, got {timeout_s}")
         if fps is not None and not (np.isfinite(fps) and fps > 0):
             raise InputError(f"fps must be a positive frame rate in Hz, got {fps}")
-        if roi is not None:
-            roi = tuple(int(v) for v in roi)
-            if len(roi) != 4 or roi[0] < 0 or roi[1] < 0 or roi[2] <= 0 or roi[3] <= 0:
-                raise InputError(f"roi must be (x, y, w, h) with w, h > 0, got {roi!r}")
         self.host = str(host)
         self.port = int(port)
         self.device = device
         self.requested_fps = None if fps is None else float(fps)
-        self.roi = roi
+        self.roi = parse_roi(roi)
         self.timeout_s = float(timeout_s)
         self.connect_timeout_s = float(connect_timeout_s)
         self.fresh = bool(fresh)
@@ -257,14 +254,7 @@ class IgtlFrameSource(FrameSource):
             raw = self._raw(first[0])
             self._full_shape = (int(raw.shape[0]), int(raw.shape[1]))
             self._dtype = raw.dtype
-            if self.roi is not None:
-                x, y, w, h = self.roi
-                hh, ww = self._full_shape
-                if x + w > ww or y + h > hh:
-                    raise InputError(
-                        f"roi {self.roi} reaches outside the {ww}x{hh} (width x height) image "
-                        f"of {self.url}: pick one inside it (vibalign roi {self.url})"
-                    )
+            self._check_roi_fits(f"image of {self.url}", f"vibalign roi {self.url}")
             self._fs = self.requested_fps or self._estimate_rate()
             self._reset_counters()
         except BaseException:
@@ -293,16 +283,6 @@ class IgtlFrameSource(FrameSource):
     def fs(self) -> float:
         """Nominal frame rate (Hz): given, or estimated from the first timestamps."""
         return self._fs
-
-    @property
-    def frame_shape(self) -> tuple[int, int]:
-        if self.roi is not None:
-            return (self.roi[3], self.roi[2])
-        return self._full_shape
-
-    @property
-    def full_shape(self) -> tuple[int, int]:
-        return self._full_shape
 
     @property
     def ijk_to_world(self) -> np.ndarray:
@@ -532,11 +512,7 @@ class IgtlFrameSource(FrameSource):
         return img[0]
 
     def _process(self, raw: np.ndarray) -> np.ndarray:
-        img = raw
-        if self.roi is not None:
-            x, y, w, h = self.roi
-            img = img[y : y + h, x : x + w]
-        return _grey(img)
+        return _grey(self._crop(raw))
 
     def _estimate_rate(self) -> float:
         """Rate from the first frames' timestamps (kept in the pending queue, not lost)."""
