@@ -40,10 +40,10 @@ from pathlib import Path
 
 import numpy as np
 
-from vibalign import FrameBatch, Pose
+from vibalign import FrameBatch
 from vibalign.control import RestoreConfig
-from vibalign.hardware._worlds import World
-from vibalign.hardware.base import FrameSource, ProbeRobot, Vibrator
+from vibalign.hardware._worlds import World, sim_world
+from vibalign.hardware.base import FrameSource
 from vibalign.monitor import Monitor, MonitorSettings
 from vibalign.web import WebServer
 from vibalign.web._app import encode_update
@@ -131,55 +131,11 @@ class PacedSpeckle(FrameSource):
         return FrameBatch(np.stack(out), self._fs, np.array(ts))
 
 
-class StillRobot(ProbeRobot):
-    def connect(self):
-        pass
-
-    def close(self):
-        pass
-
-    @property
-    def is_connected(self):
-        return True
-
-    def pose(self):
-        return Pose()
-
-    def move(self, move):
-        raise RuntimeError("the latency benchmark never moves")
-
-    def stop(self):
-        pass
-
-    def set_reference(self, pose=None):
-        pass
-
-
-class IdleVibrator(Vibrator):
-    running = True
-    frequency_hz = 2.0
-    amplitude_deg = 10.0
-
-    def connect(self):
-        pass
-
-    def close(self):
-        pass
-
-    @property
-    def is_connected(self):
-        return True
-
-    def start(self, *, frequency_hz=2.0, amplitude_deg=10.0):
-        self.running = True
-
-    def stop(self):
-        self.running = False
-
-
 def run_case(ctx, shape, *, seconds, warmup, deflate=False):
     source = PacedSpeckle(shape)
-    world = World(StillRobot(), source, IdleVibrator(), kind="bench", clock=time.monotonic)
+    # the simulator's probe and motor: the probe never moves here, the motor runs
+    sim = sim_world(preset="small").sim
+    world = World(sim.robot, source, sim.vibrator, kind="bench", clock=time.monotonic)
     mon = Monitor(world, RestoreConfig(), settings=MonitorSettings(chunk_frames=1))
     server_ms, encode_ms = [], []
 
@@ -253,7 +209,6 @@ def during_restoration(ctx, *, timeout_s=120.0):
     The simulator (small preset) drifts 2.5 mm at t = 4 s; ``--auto`` restores it in the
     monitor's thread while this polls the API every 0.1 s.
     """
-    from vibalign.hardware._worlds import sim_world
     from vibalign.monitor import SimDrift
 
     w = sim_world(seed=21, preset="small")
