@@ -39,6 +39,19 @@ def wait_until(cond, timeout=10.0, what="condition"):
     raise AssertionError(f"timed out waiting for {what}")
 
 
+def node_params(prefix: str, **params):
+    """The node's parameters with every topic and the service under ``prefix``."""
+    topics = {
+        "image_topic": "/image",
+        "heatmap_topic": "/heatmap",
+        "energy_topic": "/energy",
+        "target_topic": "/probe_target",
+        "reached_topic": "/probe_pose",
+        "restore_service": "/restore",
+    }
+    return {**{k: prefix + v for k, v in topics.items()}, **params}
+
+
 def stamp(t: float):
     from builtin_interfaces.msg import Time
 
@@ -95,17 +108,14 @@ def test_energy_and_heatmap_topics_carry_the_right_values(spinner, topic_prefix)
     node = spinner.add(
         create_node(
             "vibalign_energy_test",
-            parameter_overrides={
-                "image_topic": topic_prefix + "/image",
-                "heatmap_topic": topic_prefix + "/heatmap",
-                "energy_topic": topic_prefix + "/energy",
-                "restore_service": topic_prefix + "/restore",
-                "fs": fs,
-                "window": window,
-                "band": [1.5, 2.5],
-                "roi": [1, 2, 6, 5],
-                "image_reliable": True,
-            },
+            parameter_overrides=node_params(
+                topic_prefix,
+                fs=fs,
+                window=window,
+                band=[1.5, 2.5],
+                roi=[1, 2, 6, 5],
+                image_reliable=True,
+            ),
         )
     )
     peer = spinner.add(Node("frames_and_listener"))
@@ -215,19 +225,14 @@ def test_restore_service_converges_through_ros(spinner, topic_prefix):
     node = spinner.add(
         create_node(
             "vibalign_restore_test",
-            parameter_overrides={
-                "image_topic": topic_prefix + "/image",
-                "heatmap_topic": topic_prefix + "/heatmap",
-                "energy_topic": topic_prefix + "/energy",
-                "target_topic": topic_prefix + "/probe_target",
-                "reached_topic": topic_prefix + "/probe_pose",
-                "restore_service": topic_prefix + "/restore",
-                "image_reliable": True,  # no frame lost under CI load: a phase jump is noise
-                "fs": 20.0,
-                "window": 20,
-                "settle_s": 0.05,
-                "move_timeout_s": 5.0,
-            },
+            parameter_overrides=node_params(
+                topic_prefix,
+                image_reliable=True,  # no frame lost under CI load: a phase jump is noise
+                fs=20.0,
+                window=20,
+                settle_s=0.05,
+                move_timeout_s=5.0,
+            ),
         )
     )
     client_node = spinner.add(Node("restore_client"))
@@ -323,16 +328,11 @@ def test_connect_ros_devices_drive_restore(spinner, topic_prefix):
     try:
         robot, source, vib, node = None, None, None, None
         robot, source, vib, node = connect_ros(
-            parameter_overrides={
-                "image_topic": topic_prefix + "/image",
-                "target_topic": topic_prefix + "/probe_target",
-                "reached_topic": topic_prefix + "/probe_pose",
-                "restore_service": topic_prefix + "/restore",
-                "energy_topic": topic_prefix + "/energy",
-                "heatmap_topic": topic_prefix + "/heatmap",
-                "window": 20,
-                "image_reliable": True,
-            }
+            parameter_overrides=node_params(
+                topic_prefix,
+                window=20,
+                image_reliable=True,
+            )
         )
         session = restore(robot, source, vib, RestoreConfig(window_frames=20, settle_s=0.05))
     finally:
@@ -410,18 +410,13 @@ def test_restore_with_the_simulator_behind_ros(spinner, topic_prefix):
     node = spinner.add(
         create_node(
             "vibalign_simworld",
-            parameter_overrides={
-                "image_topic": topic_prefix + "/image",
-                "heatmap_topic": topic_prefix + "/heatmap",
-                "energy_topic": topic_prefix + "/energy",
-                "target_topic": topic_prefix + "/probe_target",
-                "reached_topic": topic_prefix + "/probe_pose",
-                "restore_service": topic_prefix + "/restore",
-                "fs": float(world.source.fs),
-                "image_reliable": True,
-                "window": 30,
-                "settle_s": 0.0,
-            },
+            parameter_overrides=node_params(
+                topic_prefix,
+                fs=float(world.source.fs),
+                image_reliable=True,
+                window=30,
+                settle_s=0.0,
+            ),
         )
     )
     client = spinner.add(Node("simworld_client")).create_client(Trigger, topic_prefix + "/restore")
