@@ -6,7 +6,7 @@ import functools
 import json
 import sys
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Annotated, Any, TypeVar
 
 import typer
 
@@ -69,3 +69,15 @@ def read_token(path, env: str) -> str | None:
             raise ConfigError(f"--token-file {path} is empty: write the token on its first line")
         return text
     return os.environ.get(env) or None
+
+
+# Options that several commands read a recording with (one wording everywhere).
+RECORDING_HELP = "Video, image folder, .npy/.npz, .h5, DICOM cine or ROS bag."
+FpsOption = Annotated[
+    float | None,
+    typer.Option("--fps", help="Frame rate in Hz (overrides the file's; needed for .npy)."),
+]
+BandOption = Annotated[
+    tuple[float, float],
+    typer.Option("--band", help="Frequency band LO HI in Hz (open interval)."),
+]

@@ -9,7 +9,7 @@ from typing import Annotated
 import typer
 
 from .._errors import InputError
-from ._common import echo_json, user_errors, warn
+from ._common import RECORDING_HELP, BandOption, FpsOption, echo_json, user_errors, warn
 
 __all__ = ["energy", "register"]
 
@@ -100,18 +100,12 @@ def energy(
     input: Annotated[
         Path | None,
         typer.Argument(
-            help="Video, image folder, .npy/.npz, .h5, DICOM cine or ROS bag.",
+            help=RECORDING_HELP,
             show_default=False,
         ),
     ] = None,
-    fps: Annotated[
-        float | None,
-        typer.Option("--fps", help="Frame rate in Hz (overrides the file's; needed for .npy)."),
-    ] = None,
-    band: Annotated[
-        tuple[float, float],
-        typer.Option("--band", help="Frequency band LO HI in Hz (open interval)."),
-    ] = (1.5, 2.5),
+    fps: FpsOption = None,
+    band: BandOption = (1.5, 2.5),
     inclusive: Annotated[
         bool, typer.Option("--inclusive", help="Count bins lying exactly on a band edge.")
     ] = False,

@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from .._errors import InputError
-from ._common import echo_json, user_errors
+from ._common import RECORDING_HELP, BandOption, FpsOption, echo_json, user_errors
 
 __all__ = ["locate", "register"]
 
@@ -18,18 +18,12 @@ def locate(
     input: Annotated[
         Path,
         typer.Argument(
-            help="Video, image folder, .npy/.npz, .h5, DICOM cine or ROS bag.",
+            help=RECORDING_HELP,
             show_default=False,
         ),
     ],
-    fps: Annotated[
-        float | None,
-        typer.Option("--fps", help="Frame rate in Hz (overrides the file's; needed for .npy)."),
-    ] = None,
-    band: Annotated[
-        tuple[float, float],
-        typer.Option("--band", help="Frequency band LO HI in Hz (open interval)."),
-    ] = (1.5, 2.5),
+    fps: FpsOption = None,
+    band: BandOption = (1.5, 2.5),
     roi: Annotated[
         tuple[int, int, int, int] | None,
         typer.Option(
