@@ -268,3 +268,63 @@ def test_read_reference_csv_and_codec_names(tmp_path):
     assert codec_is_lossless("h264", "High") is False
     assert codec_is_lossless("h264", "High 4:4:4 Predictive") is None
     assert codec_is_lossless("mjpeg", None) is False
+
+
+def test_displacement_basis_hats_follow_the_measured_motion():
+    from scipy.ndimage import gaussian_filter
+
+    from vibalign.energy import correlation_length, displacement_basis
+    from vibalign.energy._motion import _fourier_shift
+
+    texture = gaussian_filter(np.random.default_rng(4).normal(size=(40, 48)), 1.5)
+    x = 100.0 + 40.0 * np.repeat(texture[None], T, axis=0)
+    assert displacement_basis(x)[0].shape == (1, T)  # still tissue: nothing to resolve
+    true = np.column_stack([1.5 * np.sin(2 * np.pi * 1.2 * np.arange(T) / FS), np.zeros(T)])
+    basis, info = displacement_basis(_fourier_shift(x, true))
+    corr = correlation_length(x, (1.0, 0.0))
+    assert 1.0 < corr < 4.0
+    assert info["range_px"] == pytest.approx(3.0, rel=0.05)
+    assert basis.shape[0] == min(int(np.ceil(info["range_px"] / (0.4 * corr))) + 1, T // 8)
+    np.testing.assert_allclose(basis.sum(axis=0), 1.0)
+    assert basis.min() >= 0.0
+    assert abs(info["axis"][0]) > 0.99  # the motion is along the rows
+
+
+def test_displacement_lockin_keeps_the_energy_under_a_heartbeat():
+    # a 0.2 mm heartbeat moves the speckle by about a pixel: one coherent lock-in over the
+    # window averages the responses of different tissue; resolved by displacement it keeps
+    # the motionless scene's energy (seed not used to choose the knot spacing)
+    from vibalign.sim import SimWorld
+
+    def mean_energy(**kw):
+        world = SimWorld.create(seed=3, preset="small", **kw)
+        out = {None: [], "displacement": []}
+        for _ in range(4):
+            batch = world.source.acquire(60)
+            ref = world.vibrator.readback(batch.timestamps[0] - 0.1)
+            for motion in out:
+                est = vibration_energy(
+                    batch.frames,
+                    fs=batch.fs,
+                    timestamps=batch.timestamps,
+                    method="lockin",
+                    reference=ref,
+                    motion=motion,
+                )
+                out[motion].append(est)
+        return out
+
+    still = mean_energy()
+    moving = mean_energy(heartbeat_amplitude_mm=0.2, heartbeat_hz=1.2)
+    # without motion it is the plain lock-in, bit for bit
+    for a, b in zip(still[None], still["displacement"], strict=True):
+        assert b.extra["motion_knots"] == 1
+        assert b.energy == a.energy
+    e0 = np.mean([e.energy for e in still[None]])
+    plain = np.mean([e.energy for e in moving[None]])
+    resolved = np.mean([e.energy for e in moving["displacement"]])
+    assert plain < 0.8 * e0
+    assert resolved == pytest.approx(e0, rel=0.1)
+    assert all(e.extra["motion_knots"] > 2 for e in moving["displacement"])
+    with pytest.raises(InputError, match="motion='displacement'"):
+        vibration_energy(moving[None][0].heatmap[None].repeat(60, 0), fs=FS, motion="displacement")

@@ -18,12 +18,18 @@ from ._core import (
 )
 from ._locate import NeedleEstimate, locate_needle
 from ._measure import Measurement, MeasureSettings, measure, measure_heatmap, noise_floor
-from ._motion import compensate_rigid_motion, rigid_shifts
+from ._motion import (
+    compensate_rigid_motion,
+    correlation_length,
+    displacement_basis,
+    rigid_shifts,
+)
 from ._resample import resample_uniform
 from ._streaming import StreamingEnergy
 from ._streaming_vibration import StreamingVibrationEnergy
 from ._vibration import (
     METHODS,
+    MOTIONS,
     EnergyEstimate,
     estimate_frequency,
     fit_reference,
@@ -33,6 +39,7 @@ from ._vibration import (
 
 __all__ = [
     "METHODS",
+    "MOTIONS",
     "EnergyEstimate",
     "MeasureSettings",
     "Measurement",
@@ -42,6 +49,8 @@ __all__ = [
     "band_bins",
     "bandpass_energy",
     "compensate_rigid_motion",
+    "correlation_length",
+    "displacement_basis",
     "energy_metric",
     "estimate_frequency",
     "fit_reference",

@@ -1,9 +1,22 @@
-"""Rigid in-plane motion of the whole image (heartbeat, breathing, probe drift), undone.
+"""Rigid in-plane motion of the whole image (heartbeat, breathing, probe drift).
 
 Per frame, the shift against the window's middle frame is the peak of their FFT cross-
-correlation with a three-point parabolic sub-pixel fit, refined on the shifted frames; the
-frames are then moved back by the Fourier shift theorem.  Pixels within the largest shift
-of the border receive wrapped-around content and should be left out of a metric.
+correlation with a three-point parabolic sub-pixel fit, refined on the shifted frames.
+
+Two ways to use it:
+
+- :func:`compensate_rigid_motion` moves the frames back by the Fourier shift theorem.
+  Pixels within the largest shift of the border receive wrapped-around content and should
+  be left out of a metric.  A log-compressed speckle image is not band-limited (it is the
+  log of the envelope of a band-limited echo, sampled near its resolution), so
+  interpolating it by a fraction of a pixel does not recover what the pixel would have
+  shown: measured in the simulator, a 0.2 mm heartbeat still costs the lock-in energy
+  24 % after compensation with the true shifts.
+- :func:`displacement_basis` only *measures* the motion: it returns piecewise-linear
+  ("hat") functions of each frame's displacement along the main motion axis, with knots a
+  fraction of the speckle correlation length apart, so that an estimator can model each
+  pixel's response as a function of where the tissue under it is (no interpolation of the
+  image; see ``motion="displacement"`` in :func:`~vibalign.energy.vibration_energy`).
 """
 
 from __future__ import annotations
@@ -12,7 +25,22 @@ import math
 
 import numpy as np
 
-__all__ = ["compensate_rigid_motion", "rigid_shifts"]
+__all__ = [
+    "compensate_rigid_motion",
+    "correlation_length",
+    "displacement_basis",
+    "rigid_shifts",
+]
+
+#: Knot spacing of :func:`displacement_basis` as a fraction of the speckle correlation
+#: length (half width at half maximum of the image autocorrelation along the motion).
+#: Measured in the simulator (heartbeat 0.2 mm, 1.2 Hz, 60-frame windows): 0.4 keeps the
+#: lock-in energy within 3-4 % of the motionless scene at 0 and 1 mm; 0.6 loses 6 %, 0.3
+#: gains 6-9 % (more regressors fit more of the motion's own intensity change).
+KNOT_FRACTION = 0.4
+#: At least this many frames per knot: the number of knots is capped at ``T // 8``
+#: (each knot carries a mean, an in-phase and a quadrature coefficient).
+FRAMES_PER_KNOT = 8
 
 
 def _fourier_shift(x: np.ndarray, shifts: np.ndarray) -> np.ndarray:
@@ -64,3 +92,83 @@ def compensate_rigid_motion(frames, *, iterations: int = 2):
     shifts = rigid_shifts(x, iterations=iterations)
     border = math.ceil(float(np.abs(shifts).max())) + 1 if shifts.size else 0
     return _fourier_shift(x, shifts), shifts, border
+
+
+def correlation_length(frames, direction=(1.0, 0.0), *, n_frames: int = 5) -> float:
+    """Speckle correlation length (pixels) along ``direction`` = (rows, cols).
+
+    The half width at half maximum of the autocorrelation of the mean-removed frames
+    (``n_frames`` of them spread over the window), along the rows and along the columns,
+    linearly interpolated between lags; for an oblique direction the two are combined as
+    the radius of the ellipse they span.
+    """
+    x = np.asarray(frames, dtype=np.float64)
+    t, h, w = x.shape
+    pick = np.unique(np.linspace(0, t - 1, min(n_frames, t)).round().astype(int))
+    f = x[pick] - x[pick].mean(axis=(1, 2), keepdims=True)
+    spec = np.fft.rfft2(f, s=(2 * h, 2 * w))
+    ac = np.fft.irfft2(np.abs(spec) ** 2, s=(2 * h, 2 * w)).sum(axis=0)
+    if not ac[0, 0] > 0:
+        return 1.0
+
+    def hwhm(a: np.ndarray) -> float:
+        a = a / a[0]
+        below = np.flatnonzero(a < 0.5)
+        if not below.size:
+            return float(len(a))
+        k = int(below[0])
+        return float(k - 1 + (a[k - 1] - 0.5) / (a[k - 1] - a[k]))
+
+    ly = hwhm(ac[: h // 2, 0])
+    lx = hwhm(ac[0, : w // 2])
+    dy, dx = (float(v) for v in direction)
+    norm = math.hypot(dy, dx)
+    if norm == 0:
+        return min(ly, lx)
+    dy, dx = dy / norm, dx / norm
+    return 1.0 / math.sqrt((dy / ly) ** 2 + (dx / lx) ** 2)
+
+
+def displacement_basis(frames, *, knot_fraction: float | None = None):
+    """Hat functions of each frame's displacement: ``(basis (K, T), info)``.
+
+    The rigid shifts (:func:`rigid_shifts`) are projected on their main axis (the first
+    principal direction of the mean-removed shift track) to one displacement ``p_t`` per
+    frame.  Knots are spread evenly over ``[min p, max p]``, about ``knot_fraction``
+    speckle correlation lengths apart (:func:`correlation_length` along that axis), at
+    most ``T // 8`` of them.  Row ``k`` is the piecewise-linear function that is 1 at knot
+    ``k`` and 0 at its neighbours; the rows sum to 1.  When the displacement spans less
+    than one spacing, ``basis`` is a single row of ones (nothing to resolve).
+
+    ``info`` holds ``shifts`` (T, 2), ``axis`` (2,), ``displacement_px`` (T,),
+    ``range_px``, ``spacing_px`` and ``correlation_px``.
+    """
+    x = np.asarray(frames, dtype=np.float64)
+    t = x.shape[0]
+    shifts = rigid_shifts(x)
+    s = shifts - shifts.mean(axis=0)
+    if np.any(s):
+        axis = np.linalg.svd(s, full_matrices=False)[2][0]
+    else:
+        axis = np.array([1.0, 0.0])
+    p = s @ axis
+    span = float(p.max() - p.min()) if t else 0.0
+    corr = correlation_length(x, axis)
+    frac = KNOT_FRACTION if knot_fraction is None else float(knot_fraction)
+    spacing = max(frac * corr, 1e-6)
+    intervals = min(math.ceil(span / spacing), max(t // FRAMES_PER_KNOT - 1, 0))
+    info = {
+        "shifts": shifts,
+        "axis": axis,
+        "displacement_px": p,
+        "range_px": span,
+        "correlation_px": corr,
+        "spacing_px": spacing,
+    }
+    if intervals <= 1:
+        return np.ones((1, t)), info
+    knots = np.linspace(p.min(), p.max(), intervals + 1)
+    step = knots[1] - knots[0]
+    info["spacing_px"] = float(step)
+    basis = np.clip(1.0 - np.abs(p[None, :] - knots[:, None]) / step, 0.0, None)
+    return basis, info

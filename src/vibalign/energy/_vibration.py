@@ -59,6 +59,9 @@ __all__ = [
 ]
 
 METHODS = ("tracked", "lockin", "paper")
+#: Options of ``motion``: none, undo rigid motion by interpolation, or resolve the response
+#: by the measured displacement (lock-in).
+MOTIONS = (None, "rigid", "displacement")
 
 # Pixels used to estimate the frequency (a regular sub-grid); more only costs time.
 _FREQ_PIXELS = 4096
@@ -356,7 +359,7 @@ def _noise_correlation_area(
         return 1.0
     y0, x0 = (h - ph) // 2, (w - pw) // 2
     patch = x[:, y0 : y0 + ph, x0 : x0 + pw].reshape(t, -1).astype(np.float64)
-    coef = _coefficients(r @ patch, r @ r.T)
+    coef = np.linalg.lstsq(r.T, patch, rcond=None)[0]
     resid = (patch - r.T @ coef).reshape(t, ph, pw)
     spec = np.fft.rfft(resid, axis=0)
     freqs = np.fft.rfftfreq(t, 1.0 / fs)
@@ -516,11 +519,17 @@ def vibration_energy(
         (drift, breathing) and the strongest periodic motion found outside the vibration
         (e.g. a heartbeat and its harmonics, one of which may fall inside the band), so
         that its leakage does not count as vibration energy.
-    motion : {None, "rigid"}
+    motion : {None, "rigid", "displacement"}
         ``"rigid"``: first undo the rigid in-plane motion of the whole image (heartbeat,
         breathing) frame by frame (:func:`~vibalign.energy.compensate_rigid_motion`); the
         heatmap is then 0 within the largest shift of the border and E is the mean of the
         rest (or of ``roi``).  Costs about T FFTs of the image.
+        ``"displacement"`` (``lockin`` only): measure the rigid motion the same way but do
+        not move the frames; instead fit each pixel's mean and motor response as
+        piecewise-linear functions of the measured displacement
+        (:func:`~vibalign.energy.displacement_basis`) and take the energy of the whole
+        fitted motor-locked part (see docs/energy.md).  Equals the plain lock-in when the
+        tissue moves less than one knot spacing.
     inclusive : bool
         Band-edge rule of ``paper``.
     roi : (4,) tuple of int, optional
@@ -556,8 +565,15 @@ def vibration_energy(
         raise InputError("normalise=True needs reference=(t, angle_deg) to measure the amplitude")
     if not (math.isfinite(nominal_amplitude_deg) and nominal_amplitude_deg > 0):
         raise InputError(f"nominal_amplitude_deg must be > 0, got {nominal_amplitude_deg}")
-    if motion not in (None, "rigid"):
-        raise InputError(f"motion must be None or 'rigid', got {motion!r}")
+    if motion not in MOTIONS:
+        raise InputError(
+            f"motion must be None, 'rigid' or 'displacement', got {motion!r}"
+        )
+    if motion == "displacement" and method != "lockin":
+        raise InputError(
+            "motion='displacement' resolves the motor-locked response by tissue position and "
+            "needs the motor phase: use method='lockin' with reference=(t, angle_deg)"
+        )
     x = _as_frames(frames, channel_order=channel_order)
     t, h, w = x.shape
     if roi is not None:
@@ -570,6 +586,19 @@ def vibration_energy(
         border = min(border, (min(h, w) - 1) // 2)
         if roi is None and border:
             roi = (border, border, w - 2 * border, h - 2 * border)
+    basis = None
+    motion_info: dict[str, Any] = {}
+    if motion == "displacement":
+        from ._motion import displacement_basis
+
+        basis, minfo = displacement_basis(x)
+        motion_info = {
+            "motion_range_px": minfo["range_px"],
+            "motion_knots": int(basis.shape[0]),
+            "motion_spacing_px": minfo["spacing_px"],
+        }
+        if basis.shape[0] == 1:
+            basis = None  # the tissue hardly moves: the plain lock-in
     times = _frame_times(timestamps, t, fs)
     t_rel = times - times[0]
     if frequency_hz is not None:
@@ -616,35 +645,14 @@ def vibration_energy(
         if f_nuisance is not None:
             harm = _harmonic_rows(t_rel, f_nuisance, fs, f_vib, min_sep)
             extra_rows = np.vstack([extra_rows, harm])
-    r = np.vstack([_regressors(t_rel, 2 * np.pi * f_vib, phase), extra_rows])
-    gram = r @ r.T
-    coef_v, s2 = _residual_variance(xv, r, gram)
-    if method == "paper":
-        bins = band_bins(t, fs, (lo, hi), inclusive=inclusive)
-        _check_bins(bins, t, fs, (lo, hi), inclusive)
-        heat = bandpass_energy(x, fs=fs, band=(lo, hi), inclusive=inclusive)
-        # the in-band energy of the sampled pixels, each bin adding its own noise term
-        e_v = bandpass_energy(xv.reshape(t, 1, -1), fs=fs, band=(lo, hi), inclusive=inclusive)
-        var = 4.0 * s2 * (e_v.ravel() + bins.size * s2)
-    else:
-        # the LS coefficients of the sine and cosine are linear in the data: fold G^-1 into
-        # the regressors and project once on two rows (as the paper's one-bin product)
-        fit_rows = np.ascontiguousarray((np.linalg.inv(gram) @ r)[1:3])
-        with np.errstate(invalid="ignore", over="ignore"):
-            ab = _project(x2d, fit_rows)
-        coef = (None, ab[0], ab[1])  # the mean's coefficient is not needed
-        if method == "tracked":
-            e = _sinusoid_energy(coef, gram)
-            var = 4.0 * s2 * (_sinusoid_energy(coef_v, gram) + s2)
-        else:
-            # in phase (sin, the motor's own shape) and quadrature energy
-            e = gram[1, 1] * coef[1] ** 2
-            e_v = gram[1, 1] * coef_v[1] ** 2
-            if debias:
-                e = e - gram[2, 2] * coef[2] ** 2
-                e_v = e_v - gram[2, 2] * coef_v[2] ** 2
-            var = 4.0 * s2 * (np.maximum(e_v, 0.0) + (1.0 if debias else 0.5) * s2)
+    if basis is not None:
+        r, e, var = _displacement_lockin(
+            x2d, xv, t_rel, 2 * np.pi * f_vib, phase, basis, extra_rows, debias
+        )
         heat = e.reshape(h, w)
+    else:
+        r = np.vstack([_regressors(t_rel, 2 * np.pi * f_vib, phase), extra_rows])
+        heat, var = _one_frequency_fit(x, x2d, xv, r, method, debias, fs, (lo, hi), inclusive)
     heat = _check_finite(np.ascontiguousarray(heat, dtype=np.float64), x)
     if border:
         heat = heat.copy()
@@ -676,8 +684,88 @@ def vibration_energy(
             "phase_rad": float(phase),
             "nuisance_hz": f_nuisance,
             "regressors": int(r.shape[0]),
+            **motion_info,
         },
     )
+
+
+def _one_frequency_fit(x, x2d, xv, r, method, debias, fs, band, inclusive):
+    """(heatmap (H, W), per-pixel variance on the subset) for the plain fits."""
+    t, h, w = x.shape
+    gram = r @ r.T
+    coef_v, s2 = _residual_variance(xv, r, gram)
+    if method == "paper":
+        bins = band_bins(t, fs, band, inclusive=inclusive)
+        _check_bins(bins, t, fs, band, inclusive)
+        heat = bandpass_energy(x, fs=fs, band=band, inclusive=inclusive)
+        # the in-band energy of the sampled pixels, each bin adding its own noise term
+        e_v = bandpass_energy(xv.reshape(t, 1, -1), fs=fs, band=band, inclusive=inclusive)
+        return heat, 4.0 * s2 * (e_v.ravel() + bins.size * s2)
+    # the LS coefficients of the sine and cosine are linear in the data: fold G^-1 into
+    # the regressors and project once on two rows (as the paper's one-bin product)
+    fit_rows = np.ascontiguousarray((np.linalg.inv(gram) @ r)[1:3])
+    with np.errstate(invalid="ignore", over="ignore"):
+        ab = _project(x2d, fit_rows)
+    coef = (None, ab[0], ab[1])  # the mean's coefficient is not needed
+    if method == "tracked":
+        e = _sinusoid_energy(coef, gram)
+        var = 4.0 * s2 * (_sinusoid_energy(coef_v, gram) + s2)
+    else:
+        # in phase (sin, the motor's own shape) and quadrature energy
+        e = gram[1, 1] * coef[1] ** 2
+        e_v = gram[1, 1] * coef_v[1] ** 2
+        if debias:
+            e = e - gram[2, 2] * coef[2] ** 2
+            e_v = e_v - gram[2, 2] * coef_v[2] ** 2
+        var = 4.0 * s2 * (np.maximum(e_v, 0.0) + (1.0 if debias else 0.5) * s2)
+    return e.reshape(h, w), var
+
+
+def _displacement_lockin(x2d, xv, t_rel, omega, phase, basis, extra_rows, debias):
+    """Lock-in with the response resolved by tissue displacement (``motion="displacement"``).
+
+    Each pixel is modelled as ``x_t = sum_k h_k(p_t) (c_k + I_k sin(w t + phase) +
+    Q_k cos(w t + phase)) + extra rows``, with ``h_k`` the hat functions of the measured
+    displacement ``p_t`` (``basis``, rows summing to 1): the mean intensity and the response
+    to the motor may change with where the tissue under the pixel is.  The energy is that of
+    the fitted in-phase part over the window, ``sum_t (sum_k I_k h_k sn_t)^2``, minus the
+    same for the quadrature part (``debias``): a shifted speckle pattern keeps its response
+    energy, so this stays what the motionless scene gives, whereas one coherent ``I`` over
+    the window averages responses of different tissue and cancels.
+
+    Returns ``(design (n, T), energy (P,), var (Pv,))``.
+    """
+    arg = omega * t_rel + phase
+    hs = basis * np.sin(arg)
+    hc = basis * np.cos(arg)
+    k = basis.shape[0]
+    r = np.vstack([basis, hs, hc, extra_rows])
+    pinv = np.linalg.pinv(r.T)  # (n, T): the LS coefficients are pinv @ x
+    a_i, a_q = hs @ hs.T, hc @ hc.T
+    # white noise puts s2 * tr(A cov) into each part's fitted energy; the two blocks are
+    # not exactly symmetric (the hats localise in time), so the quadrature energy is
+    # scaled to the in-phase part's noise share before it is subtracted
+    cov = pinv @ pinv.T
+    tr_i = float(np.trace(a_i @ cov[k : 2 * k, k : 2 * k]))
+    tr_q = float(np.trace(a_q @ cov[2 * k : 3 * k, 2 * k : 3 * k]))
+    q_scale = tr_i / tr_q if tr_q > 0 else 1.0
+
+    def energy(ci, cq):
+        e = np.einsum("kp,kp->p", a_i @ ci, ci)
+        if debias:
+            e -= q_scale * np.einsum("kp,kp->p", a_q @ cq, cq)
+        return e
+
+    rows = np.ascontiguousarray(pinv[k : 3 * k])
+    with np.errstate(invalid="ignore", over="ignore"):
+        c = _project(x2d, rows)
+    e = energy(c[:k], c[k:])
+    coef_v = pinv @ xv
+    rss = np.maximum(np.einsum("tp,tp->p", xv, xv) - np.einsum("tp,tp->p", r.T @ coef_v, xv), 0.0)
+    s2 = rss / max(xv.shape[0] - np.linalg.matrix_rank(r), 1)
+    e_v = energy(coef_v[k : 2 * k], coef_v[2 * k : 3 * k])
+    var = 4.0 * s2 * (np.maximum(e_v, 0.0) + (1.0 if debias else 0.5) * k * s2)
+    return r, e, var
 
 
 def _window_stderr(x, t_rel, r, gram, coef_e, method, debias, fs, f_vib):
