@@ -207,6 +207,43 @@ def test_measure_under_the_tracked_and_lockin_metrics_is_vibration_energy():
         measure(batch, MeasureSettings(metric="lockin", window=40))
     s = MeasureSettings(metric="lockin", window=40)
     assert MeasureSettings.from_config(s.to_config()) == s
+    s = MeasureSettings(
+        metric="lockin", window=40, motion="displacement", normalise=True, amplitude_exponent=0.7
+    )
+    assert MeasureSettings.from_config(s.to_config()) == s
+    assert "motion" not in MeasureSettings().to_config()  # older sessions unchanged
+    for bad, match in (
+        ({"metric": "tracked", "motion": "displacement"}, "needs metric='lockin'"),
+        ({"metric": "paper", "motion": "rigid"}, "motion needs metric"),
+        ({"metric": "tracked", "normalise": True}, "normalise needs"),
+        ({"metric": "lockin", "motion": "affine"}, "motion must be"),
+        ({"metric": "lockin", "amplitude_exponent": -1.0}, "amplitude_exponent"),
+    ):
+        with pytest.raises(InputError, match=match):
+            MeasureSettings(**bad)
+
+
+def test_measure_passes_motion_and_normalisation_to_vibration_energy():
+    from vibalign.energy import vibration_energy
+    from vibalign.sim import SimWorld
+
+    world = SimWorld.create(seed=2, preset="small", heartbeat_amplitude_mm=0.2)
+    batch = world.source.acquire(60)
+    ref = world.vibrator.readback(batch.timestamps[0] - 0.1)
+    s = MeasureSettings(metric="lockin", motion="displacement", normalise=True, noise_band=None)
+    m = measure(batch, s, reference=ref)
+    est = vibration_energy(
+        batch.frames,
+        fs=batch.fs,
+        timestamps=batch.timestamps,
+        method="lockin",
+        reference=ref,
+        motion="displacement",
+        normalise=True,
+    )
+    assert est.extra["motion_knots"] > 1
+    np.testing.assert_array_equal(m.heatmap, est.heatmap)
+    assert m.energy == est.energy
 
 
 @pytest.mark.parametrize("metric", ["tracked", "lockin"])

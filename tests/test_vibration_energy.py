@@ -112,12 +112,34 @@ def test_amplitude_normalisation():
     x = _scene(f, amp=1.1)  # the motor turns 10 % more: the tissue moves 10 % more
     ref = _reference(f, amp_deg=11.0)
     raw = vibration_energy(x, fs=FS, method="lockin", reference=ref)
-    norm = vibration_energy(x, fs=FS, method="lockin", reference=ref, normalise=True)
+    # this scene responds linearly to the angle: p = 2
+    norm = vibration_energy(
+        x, fs=FS, method="lockin", reference=ref, normalise=True, amplitude_exponent=2.0
+    )
     assert raw.energy == pytest.approx(1.21 * base.energy, rel=1e-4)
     assert norm.energy == pytest.approx(base.energy, rel=1e-4)
     assert norm.normalised and not raw.normalised
-    paper = vibration_energy(x, fs=FS, method="paper", reference=ref, normalise=True)
+    paper = vibration_energy(
+        x, fs=FS, method="paper", reference=ref, normalise=True, amplitude_exponent=2.0
+    )
     assert paper.energy == pytest.approx(energy_metric(bandpass_energy(x, fs=FS)) / 1.21)
+    # the default exponent is the saturated speckle's, calibrated from a sweep
+    from vibalign.energy import AMPLITUDE_EXPONENT, calibrate_amplitude_exponent
+
+    default = vibration_energy(x, fs=FS, method="lockin", reference=ref, normalise=True)
+    assert default.energy == pytest.approx(raw.energy * 1.1**-AMPLITUDE_EXPONENT, rel=1e-4)
+    amps, es = [], []
+    for a in (8.5, 10.0, 11.5):
+        est = vibration_energy(
+            _scene(f, amp=a / 10.0), fs=FS, method="lockin", reference=_reference(f, amp_deg=a)
+        )
+        amps.append(est.amplitude_deg)
+        es.append(est.energy)
+    assert calibrate_amplitude_exponent(amps, es) == pytest.approx(2.0, abs=1e-3)
+    with pytest.raises(InputError, match="all amplitudes are equal"):
+        calibrate_amplitude_exponent([10.0, 10.0], [1.0, 2.0])
+    with pytest.raises(InputError, match="energies must be finite and > 0"):
+        calibrate_amplitude_exponent([9.0, 10.0], [1.0, -2.0])
 
 
 def test_stderr_matches_the_spread_over_windows():

@@ -28,9 +28,11 @@ from ._resample import resample_uniform
 from ._streaming import StreamingEnergy
 from ._streaming_vibration import StreamingVibrationEnergy
 from ._vibration import (
+    AMPLITUDE_EXPONENT,
     METHODS,
     MOTIONS,
     EnergyEstimate,
+    calibrate_amplitude_exponent,
     estimate_frequency,
     fit_reference,
     validate_reference,
@@ -38,6 +40,7 @@ from ._vibration import (
 )
 
 __all__ = [
+    "AMPLITUDE_EXPONENT",
     "METHODS",
     "MOTIONS",
     "EnergyEstimate",
@@ -47,6 +50,7 @@ __all__ = [
     "StreamingEnergy",
     "StreamingVibrationEnergy",
     "band_bins",
+    "calibrate_amplitude_exponent",
     "bandpass_energy",
     "compensate_rigid_motion",
     "correlation_length",

@@ -18,7 +18,7 @@ import numpy as np
 from .._errors import InputError
 from .._types import FrameBatch
 from ._core import bandpass_energy, energy_metric, validate_band
-from ._vibration import METHODS, vibration_energy
+from ._vibration import AMPLITUDE_EXPONENT, METHODS, MOTIONS, vibration_energy
 
 __all__ = ["MeasureSettings", "Measurement", "measure", "measure_heatmap", "noise_floor"]
 
@@ -44,6 +44,15 @@ class MeasureSettings:
         (eqs. 1-2, the default); ``tracked`` and ``lockin`` are
         :func:`~vibalign.energy.vibration_energy` (the motor's own frequency from the
         frames, or its phase from the vibrator's readback).
+    motion : {None, "rigid", "displacement"}
+        Motion handling of :func:`~vibalign.energy.vibration_energy` (``tracked`` and
+        ``lockin``; ``"displacement"`` needs ``lockin``): ``"displacement"`` keeps the
+        lock-in energy under a heartbeat-like in-plane motion.
+    normalise : bool
+        ``lockin`` only: scale E by ``(nominal / measured amplitude)^amplitude_exponent``.
+    amplitude_exponent : float
+        ``p`` of the normalisation (default :data:`~vibalign.energy.AMPLITUDE_EXPONENT`,
+        measured; calibrate with :func:`~vibalign.energy.calibrate_amplitude_exponent`).
 
     Notes
     -----
@@ -57,10 +66,26 @@ class MeasureSettings:
     noise_band: tuple[float, float] | None = (3.0, 6.0)
     window: int = 60
     metric: str = "paper"
+    motion: str | None = None
+    normalise: bool = False
+    amplitude_exponent: float = AMPLITUDE_EXPONENT
 
     def __post_init__(self) -> None:
         if self.metric not in METHODS:
             raise InputError(f"metric must be one of {', '.join(METHODS)}, got {self.metric!r}")
+        if self.motion not in MOTIONS:
+            raise InputError(f"motion must be None, 'rigid' or 'displacement', got {self.motion!r}")
+        if self.motion is not None and self.metric == "paper":
+            raise InputError("motion needs metric='tracked' or 'lockin' (paper is eqs. 1-2 as is)")
+        if self.motion == "displacement" and self.metric != "lockin":
+            raise InputError("motion='displacement' needs metric='lockin' (the motor readback)")
+        if self.normalise and self.metric != "lockin":
+            raise InputError("normalise needs metric='lockin' (the amplitude from the readback)")
+        p = float(self.amplitude_exponent)
+        if not (math.isfinite(p) and p >= 0):
+            raise InputError(f"amplitude_exponent must be finite and >= 0, got {p!r}")
+        object.__setattr__(self, "amplitude_exponent", p)
+        object.__setattr__(self, "normalise", bool(self.normalise))
         object.__setattr__(self, "band", validate_band(self.band))
         if self.roi is not None:
             roi = tuple(int(v) for v in self.roi)
@@ -93,6 +118,9 @@ class MeasureSettings:
             noise_band=tuple(noise_band) if noise_band is not None else None,
             window=config.get("window_frames", defaults.window),
             metric=config.get("metric", defaults.metric),
+            motion=config.get("motion", defaults.motion),
+            normalise=config.get("normalise", defaults.normalise),
+            amplitude_exponent=config.get("amplitude_exponent", defaults.amplitude_exponent),
         )
 
     def to_config(self) -> dict[str, Any]:
@@ -104,6 +132,12 @@ class MeasureSettings:
             "window_frames": self.window,
             "metric": self.metric,
         }
+        # the motion and normalisation keys only when used: older sessions stay as they were
+        if self.motion is not None:
+            out["motion"] = self.motion
+        if self.normalise:
+            out["normalise"] = True
+            out["amplitude_exponent"] = self.amplitude_exponent
         if self.roi is not None:
             out["roi"] = list(self.roi)
         return out
@@ -163,6 +197,9 @@ def _heatmap(
         method=settings.metric,
         reference=reference if settings.metric == "lockin" else None,
         timestamps=batch.timestamps,
+        motion=settings.motion,
+        normalise=settings.normalise,
+        amplitude_exponent=settings.amplitude_exponent,
     )
     stderr = est.stderr if settings.roi is None and settings.trim == 0 else math.nan
     return est.heatmap, float(est.f_vib_hz), float(stderr)

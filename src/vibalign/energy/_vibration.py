@@ -50,7 +50,10 @@ from ._core import (
 )
 
 __all__ = [
+    "AMPLITUDE_EXPONENT",
     "METHODS",
+    "MOTIONS",
+    "calibrate_amplitude_exponent",
     "EnergyEstimate",
     "estimate_frequency",
     "fit_reference",
@@ -62,6 +65,16 @@ METHODS = ("tracked", "lockin", "paper")
 #: Options of ``motion``: none, undo rigid motion by interpolation, or resolve the response
 #: by the measured displacement (lock-in).
 MOTIONS = (None, "rigid", "displacement")
+#: Default ``p`` of the amplitude normalisation ``E * (nominal / A)^p``: the local slope
+#: d ln E / d ln A of the lock-in energy at the aligned pose, measured from readback
+#: amplitude sweeps (8.5, 10, 11.5 deg, two windows each) on four simulated worlds
+#: (preset "small", seeds 101-104): 0.64 +- 0.06.  Not 2 (a response linear in the angle):
+#: at +-10 deg the tissue next to the needle moves by a good fraction of the ultrasound
+#: wavelength, so its speckle responds like a phase modulation whose fundamental saturates
+#: (J1 of the phase swing, slope 2 x J1'/J1 < 2).  Farther from the needle plane the motion
+#: seen is smaller and the slope larger (0.84-0.90 at 1 mm, 1.3 at 2 mm in the same
+#: sweeps).  Calibrate it per setup with :func:`calibrate_amplitude_exponent`.
+AMPLITUDE_EXPONENT = 0.64
 
 # Pixels used to estimate the frequency (a regular sub-grid); more only costs time.
 _FREQ_PIXELS = 4096
@@ -340,6 +353,43 @@ def fit_reference(reference, times: np.ndarray, band, *, fs: float):
     return f, amp, phase
 
 
+def calibrate_amplitude_exponent(amplitudes_deg, energies) -> float:
+    """``p`` of ``E ~ A^p`` from an amplitude sweep: the least-squares slope of ln E on ln A.
+
+    Parameters
+    ----------
+    amplitudes_deg : (N,) array_like
+        Motor amplitudes measured from the readback (``EnergyEstimate.amplitude_deg``),
+        at least two distinct values, e.g. windows at 85, 100 and 115 % of the nominal
+        amplitude at a fixed pose near alignment.
+    energies : (N,) array_like
+        The (unnormalised) energies of those windows, > 0.
+
+    Returns
+    -------
+    p : float
+        Pass it as ``amplitude_exponent``.
+    """
+    a = np.asarray(amplitudes_deg, dtype=np.float64).ravel()
+    e = np.asarray(energies, dtype=np.float64).ravel()
+    if a.shape != e.shape or a.size < 2:
+        raise InputError("calibrate_amplitude_exponent: give one energy per amplitude (>= 2)")
+    if not (np.all(np.isfinite(a)) and np.all(a > 0)):
+        raise InputError("calibrate_amplitude_exponent: amplitudes must be finite and > 0 deg")
+    if not (np.all(np.isfinite(e)) and np.all(e > 0)):
+        raise InputError(
+            "calibrate_amplitude_exponent: energies must be finite and > 0; measure the "
+            "sweep where the vibration is visible (near the needle plane)"
+        )
+    la = np.log(a)
+    if np.ptp(la) < 1e-6:
+        raise InputError(
+            "calibrate_amplitude_exponent: all amplitudes are equal; sweep the motor "
+            "amplitude (e.g. 85, 100, 115 % of nominal)"
+        )
+    return float(np.polyfit(la, np.log(e), 1)[0])
+
+
 # --------------------------------------------------------------------------------------
 # uncertainty
 # --------------------------------------------------------------------------------------
@@ -468,7 +518,7 @@ def vibration_energy(
     frequency_hz: float | None = None,
     normalise: bool = False,
     nominal_amplitude_deg: float = 10.0,
-    amplitude_exponent: float = 2.0,
+    amplitude_exponent: float = AMPLITUDE_EXPONENT,
     debias: bool = True,
     nuisance: bool = False,
     motion: str | None = None,
@@ -501,15 +551,18 @@ def vibration_energy(
     frequency_hz : float, optional
         Use this vibration frequency instead of estimating it (``tracked``).
     normalise : bool
-        Divide heatmap and E by ``(amplitude / nominal_amplitude_deg)^2``, the measured
-        motor amplitude squared (needs ``reference``): a motor whose amplitude wanders
-        10 % then does not move the metric 20 %.
+        Multiply heatmap and E by ``(nominal_amplitude_deg / amplitude)^p`` with the
+        motor amplitude measured from ``reference`` (needed) and ``p`` =
+        ``amplitude_exponent``: a motor whose amplitude wanders 10 % then does not move
+        the metric.
     nominal_amplitude_deg : float
         The amplitude the normalised E refers to (the paper's +-10 deg).
     amplitude_exponent : float
         ``p`` in the normalisation ``(nominal / amplitude)^p``: 2 for a small motion (the
-        intensity change is linear in the angle); smaller where the speckle response
-        saturates (the simulator at +-10 deg: 0.53, see docs/energy.md).
+        intensity change is linear in the angle); the default
+        :data:`AMPLITUDE_EXPONENT` (0.64) is the slope measured at the aligned pose in the
+        simulator, where the speckle response saturates.  Calibrate it per setup from an
+        amplitude sweep with :func:`calibrate_amplitude_exponent`.
     debias : bool
         ``lockin`` only: subtract the quadrature energy (motion not locked to the motor and
         noise contribute equally to both components), so E is unbiased for them.  Pixel
