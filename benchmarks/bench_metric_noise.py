@@ -9,19 +9,27 @@ clean baseline) a simulated world (preset "small") is imaged at the aligned pose
 - ``slope_to_noise``: (mean E(0) - mean E(1 mm)) / std E(0), how many noise sigmas the
   metric drops over 1 mm;
 - ``stderr_ratio``: the mean reported standard error over the observed std (1 = honest);
-- for lock-in, ``heartbeat_change``: E with the heartbeat over E without it, same seed.
+- ``heartbeat_change``: E with the heartbeat over E without it, same seed and pose.
 
 Metrics: ``paper`` (bandpass_energy + energy_metric), ``inclusive`` (the band edges on
 bins kept), ``tracked``, ``lockin`` (motor readback), ``lockin_norm`` (lock-in with the
-amplitude normalisation; its exponent is fitted on a calibration world of another seed),
-``tracked_nuis`` / ``lockin_nuis`` (``nuisance=True``), ``lockin_mc`` (``motion="rigid"``)
-and ``all_in`` (lock-in with motion compensation, nuisance regression and normalisation).
-Nothing the simulator alone knows enters the estimates: the frequency comes from the
-frames, the phase and amplitude from the vibrator's readback.
+amplitude normalisation, its exponent calibrated from a readback amplitude sweep on a
+world of another seed; ``lockin_norm_p2`` with the small-motion exponent 2),
+``tracked_nuis`` / ``lockin_nuis`` (``nuisance=True``), ``lockin_mc`` (``motion="rigid"``),
+``lockin_disp`` (``motion="displacement"``), ``lockin_disp_norm`` (displacement and
+normalisation) and ``all_in`` (lock-in with rigid compensation, nuisance regression and
+normalisation).  Nothing the simulator alone knows enters the estimates: the frequency
+comes from the frames, the phase and amplitude from the vibrator's readback.
+
+Every window is rendered once and measured by all metrics; work the metrics share is done
+once per window (the rigid compensation of ``lockin_mc``/``all_in`` is computed once and
+passed as compensated frames with the inner region as ROI, which is what
+``motion="rigid"`` does; a normalised E is the unnormalised one times the same scale).
+``--cache DIR`` keeps the rendered windows as ``.npz`` so that a rerun only measures.
 
 Writes ``benchmarks/results/metric_noise.json`` and prints a table.
 
-    python benchmarks/bench_metric_noise.py [--windows 20] [--seed 7]
+    python benchmarks/bench_metric_noise.py [--windows 20] [--seed 7] [--cache DIR]
 """
 
 from __future__ import annotations
@@ -31,11 +39,19 @@ import json
 import math
 import platform
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
 
-from vibalign.energy import bandpass_energy, energy_metric, vibration_energy
+from vibalign.energy import (
+    AMPLITUDE_EXPONENT,
+    bandpass_energy,
+    calibrate_amplitude_exponent,
+    compensate_rigid_motion,
+    energy_metric,
+    vibration_energy,
+)
 from vibalign.sim import SimWorld
 
 CONDITIONS: dict[str, dict] = {
@@ -53,80 +69,100 @@ METRICS = (
     "tracked",
     "lockin",
     "lockin_norm",
+    "lockin_norm_p2",
     "tracked_nuis",
     "lockin_nuis",
     "lockin_mc",
+    "lockin_disp",
+    "lockin_disp_norm",
     "all_in",
 )
 OFFSET_MM = 1.0
+WINDOW = 60
+SWEEP_DEG = (8.5, 10.0, 11.5)
+NOMINAL_DEG = 10.0
 
 
-def _estimates(batch, ref, exponent: float) -> dict[str, tuple[float, float]]:
-    f, fs, ts = batch.frames, batch.fs, batch.timestamps
-    out = {
-        "paper": (energy_metric(bandpass_energy(f, fs=fs)), math.nan),
-        "inclusive": (energy_metric(bandpass_energy(f, fs=fs, inclusive=True)), math.nan),
-    }
-    paper = vibration_energy(f, fs=fs, method="paper", timestamps=ts)
-    out["paper"] = (out["paper"][0], paper.stderr)
-    e = vibration_energy(f, fs=fs, timestamps=ts)
-    out["tracked"] = (e.energy, e.stderr)
-    e = vibration_energy(f, fs=fs, timestamps=ts, method="lockin", reference=ref)
-    out["lockin"] = (e.energy, e.stderr)
-    e = vibration_energy(
-        f,
-        fs=fs,
-        timestamps=ts,
-        method="lockin",
-        reference=ref,
-        normalise=True,
-        amplitude_exponent=exponent,
-    )
-    out["lockin_norm"] = (e.energy, e.stderr)
-    e = vibration_energy(f, fs=fs, timestamps=ts, nuisance=True)
+def _estimates(f, fs, ts, ref, exponent: float) -> dict[str, tuple[float, float]]:
+    """(E, stderr) per metric for one window; also the frequencies used."""
+    common = {"fs": fs, "timestamps": ts}
+    lock = {**common, "method": "lockin", "reference": ref}
+    out: dict[str, tuple[float, float]] = {}
+    paper = vibration_energy(f, method="paper", **common)  # E is energy_metric(bandpass)
+    out["paper"] = (paper.energy, paper.stderr)
+    out["inclusive"] = (energy_metric(bandpass_energy(f, fs=fs, inclusive=True)), math.nan)
+    tracked = vibration_energy(f, **common)
+    out["tracked"] = (tracked.energy, tracked.stderr)
+    lk = vibration_energy(f, **lock)
+    out["lockin"] = (lk.energy, lk.stderr)
+
+    def scaled(est, p):
+        s = (NOMINAL_DEG / est.amplitude_deg) ** p
+        return (est.energy * s, est.stderr * s)
+
+    out["lockin_norm"] = scaled(lk, exponent)
+    out["lockin_norm_p2"] = scaled(lk, 2.0)
+    e = vibration_energy(f, nuisance=True, **common)
     out["tracked_nuis"] = (e.energy, e.stderr)
-    e = vibration_energy(f, fs=fs, timestamps=ts, method="lockin", reference=ref, nuisance=True)
+    e = vibration_energy(f, nuisance=True, **lock)
     out["lockin_nuis"] = (e.energy, e.stderr)
-    e = vibration_energy(f, fs=fs, timestamps=ts, method="lockin", reference=ref, motion="rigid")
+    # motion="rigid" once: compensated frames, E over the rows/columns clear of the border
+    comp, _shifts, border = compensate_rigid_motion(f)
+    t, h, w = f.shape
+    border = min(border, (min(h, w) - 1) // 2)
+    roi = (border, border, w - 2 * border, h - 2 * border) if border else None
+    e = vibration_energy(comp, roi=roi, **lock)
     out["lockin_mc"] = (e.energy, e.stderr)
-    e = vibration_energy(
-        f,
-        fs=fs,
-        timestamps=ts,
-        method="lockin",
-        reference=ref,
-        motion="rigid",
-        nuisance=True,
-        normalise=True,
-        amplitude_exponent=exponent,
-    )
-    out["all_in"] = (e.energy, e.stderr)
+    e = vibration_energy(comp, roi=roi, nuisance=True, **lock)
+    out["all_in"] = scaled(e, exponent)
+    e = vibration_energy(f, motion="displacement", **lock)
+    out["lockin_disp"] = (e.energy, e.stderr)
+    out["lockin_disp_norm"] = scaled(e, exponent)
+    out["_f"] = (tracked.f_vib_hz, lk.f_vib_hz)
+    out["_knots"] = (float(e.extra.get("motion_knots", 1)), float(e.extra["motion_range_px"]))
     return out
 
 
-def _windows(overrides: dict, *, seed: int, offset_mm: float, n: int, exponent: float):
+def _render(overrides: dict, *, seed: int, offset_mm: float, n: int, cache: Path | None):
+    """``n`` windows (frames, fs, timestamps, readback) at a pose, from the cache if there."""
+    key = None
+    if cache is not None:
+        tag = json.dumps([overrides, seed, offset_mm, n, WINDOW], sort_keys=True)
+        key = cache / f"win_{zlib.crc32(tag.encode()):08x}.npz"
+        if key.exists():
+            z = np.load(key)
+            return [
+                (z["frames"][i], float(z["fs"]), z["t"][i], (z[f"rt{i}"], z[f"ra{i}"]))
+                for i in range(n)
+            ]
     world = SimWorld.create(seed=seed, preset="small", offset_mm=offset_mm, **overrides)
-    rows = []
+    wins = []
     for _ in range(n):
-        batch = world.source.acquire(60)
+        batch = world.source.acquire(WINDOW)
         ref = world.vibrator.readback(batch.timestamps[0] - 0.1)
-        rows.append(_estimates(batch, ref, exponent))
-    return rows
+        wins.append((batch.frames, batch.fs, batch.timestamps, ref))
+    if key is not None:
+        cache.mkdir(parents=True, exist_ok=True)
+        arrays = {
+            "frames": np.stack([w[0] for w in wins]),
+            "fs": np.float64(wins[0][1]),
+            "t": np.stack([w[2] for w in wins]),
+        }
+        for i, w in enumerate(wins):
+            arrays[f"rt{i}"], arrays[f"ra{i}"] = w[3]
+        np.savez(key, **arrays)
+    return wins
 
 
-def calibrate_exponent(*, seed: int, n: int) -> float:
-    """Fit p in E ~ A^p on a calibration world (amplitude jitter 10 %, another seed)."""
-    world = SimWorld.create(seed=seed, preset="small", amplitude_jitter=0.10)
-    logs_a, logs_e = [], []
-    for _ in range(n):
-        batch = world.source.acquire(60)
-        ref = world.vibrator.readback(batch.timestamps[0] - 0.1)
-        e = vibration_energy(
-            batch.frames, fs=batch.fs, timestamps=batch.timestamps, method="lockin", reference=ref
-        )
-        logs_a.append(math.log(e.amplitude_deg))
-        logs_e.append(math.log(max(e.energy, 1e-12)))
-    return float(np.polyfit(logs_a, logs_e, 1)[0])
+def calibrate_exponent(*, seed: int, n: int, cache: Path | None) -> tuple[float, list]:
+    """p of E ~ A^p from a readback amplitude sweep at the aligned pose (another seed)."""
+    amps, energies = [], []
+    for a in SWEEP_DEG:
+        for f, fs, ts, ref in _render({"amplitude_deg": a}, seed=seed, offset_mm=0.0, n=n, cache=cache):
+            e = vibration_energy(f, fs=fs, timestamps=ts, method="lockin", reference=ref)
+            amps.append(e.amplitude_deg)
+            energies.append(e.energy)
+    return calibrate_amplitude_exponent(amps, energies), list(zip(amps, energies, strict=True))
 
 
 def _summary(at0, at1) -> dict[str, dict[str, float]]:
@@ -143,6 +179,16 @@ def _summary(at0, at1) -> dict[str, dict[str, float]]:
             "slope_to_noise": float((e0.mean() - e1.mean()) / sd) if sd > 0 else math.inf,
             "stderr_ratio": float(s0.mean() / sd) if sd > 0 and np.isfinite(s0).all() else None,
         }
+    f_tr = np.array([r["_f"][0] for r in at0])
+    f_lk = np.array([r["_f"][1] for r in at0])
+    out["_diagnostics"] = {
+        # windows where the frames' frequency estimate is not the motor's (readback)
+        "tracked_off_motor_fraction": float(np.mean(np.abs(f_tr - f_lk) > 0.1)),
+        "tracked_f_hz": [float(v) for v in f_tr],
+        "motor_f_hz": [float(v) for v in f_lk],
+        "displacement_knots_mean": float(np.mean([r["_knots"][0] for r in at0])),
+        "motion_range_px_mean": float(np.mean([r["_knots"][1] for r in at0])),
+    }
     return out
 
 
@@ -151,63 +197,93 @@ def main() -> None:
     ap.add_argument("--windows", type=int, default=20)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    ap.add_argument("--cache", type=Path, default=None, help="keep rendered windows here")
+    ap.add_argument("--conditions", nargs="*", default=list(CONDITIONS), choices=list(CONDITIONS))
     args = ap.parse_args()
     t0 = time.time()
-    exponent = calibrate_exponent(seed=args.seed + 1000, n=args.windows)
-    results = {}
-    for name, ov in CONDITIONS.items():
-        at0 = _windows(ov, seed=args.seed, offset_mm=0.0, n=args.windows, exponent=exponent)
-        at1 = _windows(ov, seed=args.seed, offset_mm=OFFSET_MM, n=args.windows, exponent=exponent)
-        results[name] = _summary(at0, at1)
+    exponent, sweep = calibrate_exponent(seed=args.seed + 1000, n=2, cache=args.cache)
+    names = list(dict.fromkeys(["baseline", *args.conditions]))
+    results, render_s, measure_s = {}, 0.0, 0.0
+    for name in names:
+        ov = CONDITIONS[name]
+        rows = []
+        for off in (0.0, OFFSET_MM):
+            a = time.time()
+            wins = _render(ov, seed=args.seed, offset_mm=off, n=args.windows, cache=args.cache)
+            b = time.time()
+            rows.append([_estimates(f, fs, ts, ref, exponent) for f, fs, ts, ref in wins])
+            render_s += b - a
+            measure_s += time.time() - b
+        results[name] = _summary(*rows)
         print(f"  {name} done ({time.time() - t0:.0f} s)", flush=True)
-    # heartbeat: lock-in E with / without the motion, same seed and pose
-    hb, base = results["heartbeat_1.2Hz_0.2mm"], results["baseline"]
-    heartbeat_change = {m: hb[m]["mean_0mm"] / base[m]["mean_0mm"] - 1.0 for m in METRICS}
-    ratio_all = {
-        m: results["all"][m]["slope_to_noise"] / results["all"]["paper"]["slope_to_noise"]
-        for m in METRICS
-    }
-    targets = {
-        "freq_jitter_tracked_cv<=0.03": results["freq_jitter_5pc"]["tracked"]["cv"] <= 0.03,
-        "amp_jitter_lockin_norm_cv<=0.03": results["amp_jitter_10pc"]["lockin_norm"]["cv"] <= 0.03,
-        "heartbeat_lockin_change<=0.05": abs(heartbeat_change["lockin"]) <= 0.05,
-        "all_slope_to_noise>=3x_paper(tracked)": ratio_all["tracked"] >= 3.0,
-        "heartbeat_lockin_mc_change<=0.05": abs(heartbeat_change["lockin_mc"]) <= 0.05,
-    }
+    base = results["baseline"]
+    heartbeat_change = None
+    if "heartbeat_1.2Hz_0.2mm" in results:
+        hb = results["heartbeat_1.2Hz_0.2mm"]
+        heartbeat_change = {m: hb[m]["mean_0mm"] / base[m]["mean_0mm"] - 1.0 for m in METRICS}
+    ratio_all = None
+    if "all" in results:
+        ratio_all = {
+            m: results["all"][m]["slope_to_noise"] / results["all"]["paper"]["slope_to_noise"]
+            for m in METRICS
+        }
+    targets = {}
+    if "freq_jitter_5pc" in results:
+        targets["freq_jitter_tracked_cv<=0.03"] = results["freq_jitter_5pc"]["tracked"]["cv"] <= 0.03
+    if "amp_jitter_10pc" in results:
+        targets["amp_jitter_lockin_norm_cv<=0.03"] = (
+            results["amp_jitter_10pc"]["lockin_norm"]["cv"] <= 0.03
+        )
+    if heartbeat_change:
+        targets["heartbeat_lockin_change<=0.05"] = abs(heartbeat_change["lockin"]) <= 0.05
+        targets["heartbeat_lockin_disp_change<=0.05"] = abs(heartbeat_change["lockin_disp"]) <= 0.05
+    if ratio_all:
+        for m in ("tracked", "lockin_disp", "lockin_disp_norm"):
+            targets[f"all_slope_to_noise>=3x_paper({m})"] = ratio_all[m] >= 3.0
     doc = {
         "benchmark": "metric_noise",
         "simulated": True,
         "preset": "small",
         "windows": args.windows,
         "seed": args.seed,
-        "window_frames": 60,
+        "window_frames": WINDOW,
         "fs_hz": 30.0,
         "offset_mm": OFFSET_MM,
         "amplitude_exponent": exponent,
-        "conditions": CONDITIONS,
+        "amplitude_exponent_default": AMPLITUDE_EXPONENT,
+        "amplitude_sweep": {"seed": args.seed + 1000, "nominal_deg": SWEEP_DEG, "points": sweep},
+        "conditions": {n: CONDITIONS[n] for n in names},
         "results": results,
         "heartbeat_change": heartbeat_change,
         "all_slope_to_noise_vs_paper": ratio_all,
         "targets_met": targets,
         "seconds": time.time() - t0,
+        "seconds_render": render_s,
+        "seconds_measure": measure_s,
         "machine": platform.platform(),
     }
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "metric_noise.json").write_text(json.dumps(doc, indent=2) + "\n")
-    print(f"amplitude exponent (calibration world): {exponent:.3f}")
-    head = f"{'condition':<24}" + "".join(f"{m:>25}" for m in METRICS)
+    print(f"amplitude exponent (readback sweep, seed {args.seed + 1000}): {exponent:.3f}")
     print("CV of E at 0 mm / slope-to-noise (E(0)-E(1mm))/sd / stderr ratio")
-    print(head)
     for name, r in results.items():
-        cells = ""
+        print(f"{name}:")
         for m in METRICS:
             q = r[m]
             ratio = "-" if q["stderr_ratio"] is None else f"{q['stderr_ratio']:.2f}"
-            cells += f"{100 * q['cv']:>7.1f}% {q['slope_to_noise']:>7.1f} {ratio:>6}  "
-        print(f"{name:<24}{cells}")
-    print("heartbeat change of E:", {m: f"{100 * v:+.1f}%" for m, v in heartbeat_change.items()})
-    print("all: slope-to-noise / paper's:", {m: f"{v:.2f}" for m, v in ratio_all.items()})
+            print(f"    {m:<18}{100 * q['cv']:>8.1f}% {q['slope_to_noise']:>8.2f} {ratio:>6}")
+        d = r["_diagnostics"]
+        print(
+            f"    tracked off the motor in {100 * d['tracked_off_motor_fraction']:.0f} % of windows;"
+            f" displacement knots {d['displacement_knots_mean']:.1f}"
+            f" (motion {d['motion_range_px_mean']:.2f} px)"
+        )
+    if heartbeat_change:
+        print("heartbeat change of E:", {m: f"{100 * v:+.1f}%" for m, v in heartbeat_change.items()})
+    if ratio_all:
+        print("all: slope-to-noise / paper's:", {m: f"{v:.2f}" for m, v in ratio_all.items()})
     print("targets:", targets)
+    print(f"{doc['seconds']:.0f} s (render {render_s:.0f} s, measure {measure_s:.0f} s)")
 
 
 if __name__ == "__main__":

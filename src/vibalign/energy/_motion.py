@@ -57,9 +57,10 @@ def _fourier_shift(x: np.ndarray, shifts: np.ndarray) -> np.ndarray:
 def _peak_offsets(x: np.ndarray) -> np.ndarray:
     t, h, w = x.shape
     xm = x - x.mean(axis=(1, 2), keepdims=True)
-    spec = np.fft.fft2(xm)
+    # the cross-correlation of real images: the half spectrum is enough (same values)
+    spec = np.fft.rfft2(xm)
     ref = np.conj(spec[t // 2])
-    corr = np.fft.ifft2(spec * ref[None]).real
+    corr = np.fft.irfft2(spec * ref[None], s=(h, w))
     out = np.zeros((t, 2))
     for k in range(t):
         c = corr[k]
