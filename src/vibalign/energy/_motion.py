@@ -41,6 +41,12 @@ KNOT_FRACTION = 0.4
 #: At least this many frames per knot: the number of knots is capped at ``T // 8``
 #: (each knot carries a mean, an in-phase and a quadrature coefficient).
 FRAMES_PER_KNOT = 8
+#: A knot whose hat sums to fewer frames than this over the window is dropped (the
+#: lightest first; its neighbours' hats then reach over it): with too few frames its
+#: in-phase and quadrature coefficients are fitted on a fraction of a motor cycle and the
+#: fit becomes ill-conditioned (measured in the simulator's "all" condition: a 1.6-frame
+#: end knot made the design's condition number 3000 and E negative).
+MIN_KNOT_FRAMES = 4.0
 
 
 def _fourier_shift(x: np.ndarray, shifts: np.ndarray) -> np.ndarray:
@@ -137,8 +143,9 @@ def displacement_basis(frames, *, knot_fraction: float | None = None):
     principal direction of the mean-removed shift track) to one displacement ``p_t`` per
     frame.  Knots are spread evenly over ``[min p, max p]``, about ``knot_fraction``
     speckle correlation lengths apart (:func:`correlation_length` along that axis), at
-    most ``T // 8`` of them.  Row ``k`` is the piecewise-linear function that is 1 at knot
-    ``k`` and 0 at its neighbours; the rows sum to 1.  When the displacement spans less
+    most ``T // 8`` of them; a knot carrying fewer than ``MIN_KNOT_FRAMES`` frames is
+    dropped.  Row ``k`` is the piecewise-linear function that is 1 at knot ``k`` and 0 at
+    its neighbours (constant beyond the end knots); the rows sum to 1.  When the displacement spans less
     than one spacing, ``basis`` is a single row of ones (nothing to resolve).
 
     ``info`` holds ``shifts`` (T, 2), ``axis`` (2,), ``displacement_px`` (T,),
@@ -168,8 +175,14 @@ def displacement_basis(frames, *, knot_fraction: float | None = None):
     }
     if intervals <= 1:
         return np.ones((1, t)), info
-    knots = np.linspace(p.min(), p.max(), intervals + 1)
-    step = knots[1] - knots[0]
-    info["spacing_px"] = float(step)
-    basis = np.clip(1.0 - np.abs(p[None, :] - knots[:, None]) / step, 0.0, None)
+    knots = list(np.linspace(p.min(), p.max(), intervals + 1))
+    while True:
+        # hat k: 1 at knot k, 0 at its neighbours, constant beyond the end knots
+        basis = np.stack([np.interp(p, knots, np.eye(len(knots))[k]) for k in range(len(knots))])
+        mass = basis.sum(axis=1)
+        if len(knots) <= 2 or mass.min() >= MIN_KNOT_FRAMES:
+            break
+        del knots[int(np.argmin(mass))]
+    info["spacing_px"] = float(np.mean(np.diff(knots)))
+    info["knots_px"] = np.asarray(knots)
     return basis, info
