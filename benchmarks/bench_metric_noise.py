@@ -14,7 +14,8 @@ clean baseline) a simulated world (preset "small") is imaged at the aligned pose
 Metrics: ``paper`` (bandpass_energy + energy_metric), ``inclusive`` (the band edges on
 bins kept), ``tracked``, ``lockin`` (motor readback), ``lockin_norm`` (lock-in with the
 amplitude normalisation, its exponent calibrated from a readback amplitude sweep on a
-world of another seed; ``lockin_norm_p2`` with the small-motion exponent 2),
+world of another seed; ``lockin_norm_default`` with the library's default
+``AMPLITUDE_EXPONENT``, ``lockin_norm_p2`` with the small-motion exponent 2),
 ``tracked_nuis`` / ``lockin_nuis`` (``nuisance=True``), ``lockin_mc`` (``motion="rigid"``),
 ``lockin_disp`` (``motion="displacement"``), ``lockin_disp_norm`` (displacement and
 normalisation) and ``all_in`` (lock-in with rigid compensation, nuisance regression and
@@ -69,6 +70,7 @@ METRICS = (
     "tracked",
     "lockin",
     "lockin_norm",
+    "lockin_norm_default",
     "lockin_norm_p2",
     "tracked_nuis",
     "lockin_nuis",
@@ -101,6 +103,7 @@ def _estimates(f, fs, ts, ref, exponent: float) -> dict[str, tuple[float, float]
         return (est.energy * s, est.stderr * s)
 
     out["lockin_norm"] = scaled(lk, exponent)
+    out["lockin_norm_default"] = scaled(lk, AMPLITUDE_EXPONENT)
     out["lockin_norm_p2"] = scaled(lk, 2.0)
     e = vibration_energy(f, nuisance=True, **common)
     out["tracked_nuis"] = (e.energy, e.stderr)
@@ -108,7 +111,7 @@ def _estimates(f, fs, ts, ref, exponent: float) -> dict[str, tuple[float, float]
     out["lockin_nuis"] = (e.energy, e.stderr)
     # motion="rigid" once: compensated frames, E over the rows/columns clear of the border
     comp, _shifts, border = compensate_rigid_motion(f)
-    t, h, w = f.shape
+    _t, h, w = f.shape
     border = min(border, (min(h, w) - 1) // 2)
     roi = (border, border, w - 2 * border, h - 2 * border) if border else None
     e = vibration_energy(comp, roi=roi, **lock)
@@ -158,7 +161,9 @@ def calibrate_exponent(*, seed: int, n: int, cache: Path | None) -> tuple[float,
     """p of E ~ A^p from a readback amplitude sweep at the aligned pose (another seed)."""
     amps, energies = [], []
     for a in SWEEP_DEG:
-        for f, fs, ts, ref in _render({"amplitude_deg": a}, seed=seed, offset_mm=0.0, n=n, cache=cache):
+        for f, fs, ts, ref in _render(
+            {"amplitude_deg": a}, seed=seed, offset_mm=0.0, n=n, cache=cache
+        ):
             e = vibration_energy(f, fs=fs, timestamps=ts, method="lockin", reference=ref)
             amps.append(e.amplitude_deg)
             energies.append(e.energy)
@@ -229,11 +234,12 @@ def main() -> None:
         }
     targets = {}
     if "freq_jitter_5pc" in results:
-        targets["freq_jitter_tracked_cv<=0.03"] = results["freq_jitter_5pc"]["tracked"]["cv"] <= 0.03
-    if "amp_jitter_10pc" in results:
-        targets["amp_jitter_lockin_norm_cv<=0.03"] = (
-            results["amp_jitter_10pc"]["lockin_norm"]["cv"] <= 0.03
+        targets["freq_jitter_tracked_cv<=0.03"] = (
+            results["freq_jitter_5pc"]["tracked"]["cv"] <= 0.03
         )
+    if "amp_jitter_10pc" in results:
+        for m in ("lockin_norm", "lockin_norm_default"):
+            targets[f"amp_jitter_{m}_cv<=0.03"] = results["amp_jitter_10pc"][m]["cv"] <= 0.03
     if heartbeat_change:
         targets["heartbeat_lockin_change<=0.05"] = abs(heartbeat_change["lockin"]) <= 0.05
         targets["heartbeat_lockin_disp_change<=0.05"] = abs(heartbeat_change["lockin_disp"]) <= 0.05
@@ -274,12 +280,15 @@ def main() -> None:
             print(f"    {m:<18}{100 * q['cv']:>8.1f}% {q['slope_to_noise']:>8.2f} {ratio:>6}")
         d = r["_diagnostics"]
         print(
-            f"    tracked off the motor in {100 * d['tracked_off_motor_fraction']:.0f} % of windows;"
+            f"    tracked off the motor in {100 * d['tracked_off_motor_fraction']:.0f} %"
+            " of windows;"
             f" displacement knots {d['displacement_knots_mean']:.1f}"
             f" (motion {d['motion_range_px_mean']:.2f} px)"
         )
     if heartbeat_change:
-        print("heartbeat change of E:", {m: f"{100 * v:+.1f}%" for m, v in heartbeat_change.items()})
+        print(
+            "heartbeat change of E:", {m: f"{100 * v:+.1f}%" for m, v in heartbeat_change.items()}
+        )
     if ratio_all:
         print("all: slope-to-noise / paper's:", {m: f"{v:.2f}" for m, v in ratio_all.items()})
     print("targets:", targets)

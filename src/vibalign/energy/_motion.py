@@ -145,11 +145,12 @@ def displacement_basis(frames, *, knot_fraction: float | None = None):
     speckle correlation lengths apart (:func:`correlation_length` along that axis), at
     most ``T // 8`` of them; a knot carrying fewer than ``MIN_KNOT_FRAMES`` frames is
     dropped.  Row ``k`` is the piecewise-linear function that is 1 at knot ``k`` and 0 at
-    its neighbours (constant beyond the end knots); the rows sum to 1.  When the displacement spans less
-    than one spacing, ``basis`` is a single row of ones (nothing to resolve).
+    its neighbours (constant beyond the end knots); the rows sum to 1.  When the
+    displacement spans less than one spacing, ``basis`` is a single row of ones (nothing
+    to resolve).  Knot spacing ``knot_fraction`` defaults to :data:`KNOT_FRACTION`.
 
     ``info`` holds ``shifts`` (T, 2), ``axis`` (2,), ``displacement_px`` (T,),
-    ``range_px``, ``spacing_px`` and ``correlation_px``.
+    ``range_px``, ``spacing_px``, ``correlation_px`` and (when resolved) ``knots_px``.
     """
     x = np.asarray(frames, dtype=np.float64)
     t = x.shape[0]

@@ -53,8 +53,8 @@ __all__ = [
     "AMPLITUDE_EXPONENT",
     "METHODS",
     "MOTIONS",
-    "calibrate_amplitude_exponent",
     "EnergyEstimate",
+    "calibrate_amplitude_exponent",
     "estimate_frequency",
     "fit_reference",
     "validate_reference",
@@ -621,9 +621,7 @@ def vibration_energy(
     if not (math.isfinite(nominal_amplitude_deg) and nominal_amplitude_deg > 0):
         raise InputError(f"nominal_amplitude_deg must be > 0, got {nominal_amplitude_deg}")
     if motion not in MOTIONS:
-        raise InputError(
-            f"motion must be None, 'rigid' or 'displacement', got {motion!r}"
-        )
+        raise InputError(f"motion must be None, 'rigid' or 'displacement', got {motion!r}")
     if motion == "displacement" and method != "lockin":
         raise InputError(
             "motion='displacement' resolves the motor-locked response by tissue position and "
