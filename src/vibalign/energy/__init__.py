@@ -18,13 +18,21 @@ from ._core import (
 )
 from ._locate import NeedleEstimate, locate_needle
 from ._measure import Measurement, MeasureSettings, measure, measure_heatmap, noise_floor
-from ._motion import compensate_rigid_motion, rigid_shifts
+from ._motion import (
+    compensate_rigid_motion,
+    correlation_length,
+    displacement_basis,
+    rigid_shifts,
+)
 from ._resample import resample_uniform
 from ._streaming import StreamingEnergy
 from ._streaming_vibration import StreamingVibrationEnergy
 from ._vibration import (
+    AMPLITUDE_EXPONENT,
     METHODS,
+    MOTIONS,
     EnergyEstimate,
+    calibrate_amplitude_exponent,
     estimate_frequency,
     fit_reference,
     validate_reference,
@@ -32,7 +40,9 @@ from ._vibration import (
 )
 
 __all__ = [
+    "AMPLITUDE_EXPONENT",
     "METHODS",
+    "MOTIONS",
     "EnergyEstimate",
     "MeasureSettings",
     "Measurement",
@@ -41,7 +51,10 @@ __all__ = [
     "StreamingVibrationEnergy",
     "band_bins",
     "bandpass_energy",
+    "calibrate_amplitude_exponent",
     "compensate_rigid_motion",
+    "correlation_length",
+    "displacement_basis",
     "energy_metric",
     "estimate_frequency",
     "fit_reference",
