@@ -139,23 +139,30 @@ class Tissue:
             self._tiles.popitem(last=False)
         return out
 
-    def in_box(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-        """All scatterers of the tiles overlapping the world box ``[lo, hi]``."""
+    def box_tiles(self, lo: np.ndarray, hi: np.ndarray) -> tuple[tuple, list[tuple]]:
+        """The tiles overlapping the world box ``[lo, hi]``: a key of the tile range, and
+        the tile keys in the order :meth:`in_box` concatenates them."""
         t = self.scene.tile_mm
         lo = np.asarray(lo, float)
         hi = np.asarray(hi, float)
         lo = np.maximum(lo, [-np.inf, -np.inf, 0.0])
         i0 = np.floor(lo / t).astype(int)
         i1 = np.floor(hi / t).astype(int)
-        key = (tuple(i0), tuple(i1))
+        key = (tuple(int(v) for v in i0), tuple(int(v) for v in i1))
+        tiles = [
+            (ix, iy, iz)
+            for ix in range(key[0][0], key[1][0] + 1)
+            for iy in range(key[0][1], key[1][1] + 1)
+            for iz in range(max(key[0][2], 0), key[1][2] + 1)
+        ]
+        return key, tiles
+
+    def in_box(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """All scatterers of the tiles overlapping the world box ``[lo, hi]``."""
+        key, tiles = self.box_tiles(lo, hi)
         if self._box is not None and self._box[0] == key:
             return self._box[1]  # nearby poses (a closed loop) cover the same tiles
-        parts = [
-            self.tile((ix, iy, iz))
-            for ix in range(i0[0], i1[0] + 1)
-            for iy in range(i0[1], i1[1] + 1)
-            for iz in range(max(i0[2], 0), i1[2] + 1)
-        ]
+        parts = [self.tile(k) for k in tiles]
         out = np.concatenate(parts) if parts else np.zeros((0, 4), np.float32)
         out.flags.writeable = False
         self._box = (key, out)

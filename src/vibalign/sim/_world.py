@@ -116,7 +116,8 @@ class SimWorld:
         self.needle = make_needle(scene, im)
         self._refl = needle_reflectors(scene, self.needle, self.seed)
         self._cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
-        self._basis: tuple[np.ndarray, dict] | None = None
+        self._basis: tuple[tuple, dict] | None = None  # the last box's shear basis
+        self._tile_basis: OrderedDict[tuple, dict[str, np.ndarray]] = OrderedDict()
         self._tiled_pools: dict[int, np.ndarray] = {}
         self._speckle_rms = 1.0
         self._needle_gain = 1.0
@@ -296,14 +297,44 @@ class SimWorld:
         zz_lo = im.depth_range_mm[0] - (self._mz + 1) * dz
         return x_lo, x_lo + (wp + 1) * dx, zz_lo, zz_lo + (hp + 1) * dz
 
-    def _box_basis(self, box_pts: np.ndarray) -> dict[str, np.ndarray]:
-        """World-frame shear basis of a box of scatterers (it does not depend on the pose,
-        so it is kept for as long as the poses use the same tiles)."""
+    _BASIS_FIELDS = ("xyz", "xyz32", "amp", "gain", "swing", "rho", "tang")
+
+    def _box_basis(self, key: tuple, tiles: list[tuple]) -> dict[str, np.ndarray]:
+        """World-frame shear basis of the scatterers of some tiles.
+
+        It does not depend on the pose: it is computed once per tile (for the tiles not
+        seen before, in one batch) and the box's arrays are the tiles' concatenated in
+        the order of :meth:`Tissue.in_box`, so a closed loop whose poses cross tile
+        boundaries pays for the new tiles only.  The box of the last pose is kept.
+        """
         got = self._basis
-        if got is not None and got[0] is box_pts:
+        if got is not None and got[0] == key:
             return got[1]
+        cache = self._tile_basis
+        missing = [t for t in tiles if t not in cache]
+        if missing:
+            self._add_tile_basis(missing)
+        for t in tiles:
+            cache.move_to_end(t)
+        if not tiles:  # a box above the skin: no tissue
+            self._add_tile_basis([])
+        basis = {
+            name: np.concatenate([cache[t][name] for t in tiles] or [self._empty_basis[name]])
+            for name in self._BASIS_FIELDS
+        }
+        while len(cache) > max(self.tissue.max_tiles, len(tiles)):
+            cache.popitem(last=False)
+        self._basis = (key, basis)
+        return basis
+
+    def _add_tile_basis(self, tiles: list[tuple]) -> None:
+        """Compute the shear basis of these tiles' scatterers in one batch."""
         sc = self.scene
-        pts = box_pts[box_pts[:, 3] != 0]
+        parts = [self.tissue.tile(t) for t in tiles] or [np.zeros((0, 4), np.float32)]
+        owner = np.repeat(np.arange(len(parts)), [len(p) for p in parts])
+        pts = np.concatenate(parts)
+        live = pts[:, 3] != 0
+        pts, owner = pts[live], owner[live]
         xyz = pts[:, :3].astype(np.float64)
         gain, rho, tang = shear_basis(
             xyz,
@@ -316,7 +347,7 @@ class SimWorld:
         # no scatterers inside the steel shaft
         s_ax = (xyz - self.needle.tip) @ self.needle.direction
         out = ~((np.sum(rho**2, axis=1) < self.needle.radius**2) & (s_ax <= 0))
-        basis = {
+        fields = {
             "xyz": xyz[out],
             "xyz32": np.ascontiguousarray(pts[out, :3]),
             "amp": pts[out, 3],
@@ -326,8 +357,12 @@ class SimWorld:
             "rho": rho[out].astype(np.float32),
             "tang": tang[out].astype(np.float32),
         }
-        self._basis = (box_pts, basis)
-        return basis
+        cuts = np.cumsum(np.bincount(owner[out], minlength=len(parts)))[:-1]
+        split = {name: np.split(v, cuts) for name, v in fields.items()}
+        for i, t in enumerate(tiles):
+            self._tile_basis[t] = {name: split[name][i] for name in self._BASIS_FIELDS}
+        if not tiles:
+            self._empty_basis = fields
 
     def _slab_candidates(self, rotation, position) -> tuple[dict, np.ndarray]:
         """The box's shear basis and the indices of its scatterers near the slab
@@ -338,7 +373,7 @@ class SimWorld:
             [[x, y, z] for x in (x_lo, x_hi) for y in (-ext, ext) for z in (zz_lo, zz_hi)]
         )
         world_c = corners @ rotation.T + position
-        box = self._box_basis(self.tissue.in_box(world_c.min(axis=0), world_c.max(axis=0)))
+        box = self._box_basis(*self.tissue.box_tiles(world_c.min(axis=0), world_c.max(axis=0)))
         y_axis = rotation[:, 1]
         qy = box["xyz32"] @ y_axis.astype(np.float32) - np.float32(position @ y_axis)
         return box, np.flatnonzero(np.abs(qy) <= ext + 0.25)
