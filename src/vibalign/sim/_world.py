@@ -118,6 +118,7 @@ class SimWorld:
         self._cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
         self._basis: tuple[tuple, dict] | None = None  # the last box's shear basis
         self._tile_basis: OrderedDict[tuple, dict[str, np.ndarray]] = OrderedDict()
+        self._grouped: tuple[tuple, dict] | None = None  # the last box sorted by nodes
         self._tiled_pools: dict[int, np.ndarray] = {}
         self._speckle_rms = 1.0
         self._needle_gain = 1.0
@@ -364,19 +365,47 @@ class SimWorld:
         if not tiles:
             self._empty_basis = fields
 
-    def _slab_candidates(self, rotation, position) -> tuple[dict, np.ndarray]:
+    def _slab_candidates(self, rotation, position, *, groups=None) -> tuple[dict, np.ndarray]:
         """The box's shear basis and the indices of its scatterers near the slab
-        (a coarse float32 cut on the elevation: most of the box is outside the slab)."""
+        (a coarse float32 cut on the elevation: most of the box is outside the slab).
+
+        ``groups=(k, phi_ref)`` gives the box sorted by the nodes each scatterer needs
+        (see :meth:`_grouped_box`), with its group bounds in ``box["groups"]``."""
         ext = self.imaging.elevation_extent_mm
         x_lo, x_hi, zz_lo, zz_hi = self._slab_bounds()
         corners = np.array(
             [[x, y, z] for x in (x_lo, x_hi) for y in (-ext, ext) for z in (zz_lo, zz_hi)]
         )
         world_c = corners @ rotation.T + position
-        box = self._box_basis(*self.tissue.box_tiles(world_c.min(axis=0), world_c.max(axis=0)))
+        key, tiles = self.tissue.box_tiles(world_c.min(axis=0), world_c.max(axis=0))
+        box = self._box_basis(key, tiles)
+        if groups is not None:
+            box = self._grouped_box(key, box, *groups)
         y_axis = rotation[:, 1]
         qy = box["xyz32"] @ y_axis.astype(np.float32) - np.float32(position @ y_axis)
         return box, np.flatnonzero(np.abs(qy) <= ext + 0.25)
+
+    def _grouped_box(self, key: tuple, box: dict, k: int, phi_ref: float) -> dict:
+        """The box's scatterers sorted (stably) by the nodes they need at ``k`` angles up
+        to ``phi_ref`` (:func:`node_groups`), which depends on the box, not on the pose.
+
+        A pose's selection from it comes out group by group, each in box order: the
+        order the per-pose sort gave, without sorting each pose.
+        """
+        gkey = (key, int(k), float(phi_ref))
+        got = self._grouped
+        if got is not None and got[0] == gkey:
+            return got[1]
+        k2 = 2.0 * self.imaging.k0_per_mm
+        need = node_groups(box["swing"] * (k2 * phi_ref), k)
+        levels = np.unique(need)
+        parts = [np.flatnonzero(need == n) for n in levels]
+        perm = np.concatenate(parts)
+        out = {name: box[name][perm] for name in self._BASIS_FIELDS}
+        out["levels"] = levels
+        out["level_starts"] = np.cumsum([0] + [len(p) for p in parts])
+        self._grouped = (gkey, out)
+        return out
 
     def _slab_scatterers(self, rotation, position):
         """Tissue scatterers near the image slab: probe-frame positions (float64),
@@ -409,7 +438,12 @@ class SimWorld:
         hp, wp = self._padded
         ext = self.imaging.elevation_extent_mm
         k2 = 2.0 * self.imaging.k0_per_mm
-        box, sel = self._slab_candidates(rotation, position)
+        k = len(phis)
+        phi_ref = float(np.max(np.abs(phis))) if k else 0.0
+        grouped = not (phi_ref == 0.0 or k <= 3)
+        box, sel = self._slab_candidates(
+            rotation, position, groups=(k, phi_ref) if grouped else None
+        )
         # a pure translation (the translation axis of a closed loop) needs no rotation
         turned = not np.array_equal(rotation, np.eye(3))
         q = box["xyz"][sel] - position
@@ -425,27 +459,22 @@ class SimWorld:
             & (cols >= 1)
             & (cols < wp - 2)
         )
-        k = len(phis)
-        phi_ref = float(np.max(np.abs(phis))) if k else 0.0
-        if phi_ref == 0.0 or k <= 3:
-            order = np.flatnonzero(ok)
-            need = np.full(order.size, k, np.int64)
-        else:
-            need_all = node_groups(box["swing"][sel] * (k2 * phi_ref), k)
-            parts = [np.flatnonzero(ok & (need_all == n)) for n in np.unique(need_all)]
-            order = np.concatenate(parts)
-            need = need_all[order]
+        order = np.flatnonzero(ok)
         idx = sel[order]
         q, rows, cols = q[order], rows[order], cols[order]
+        if grouped:  # the box is sorted by group: each group is a run of idx
+            b = np.searchsorted(idx, box["level_starts"]).tolist()
+            levels = box["levels"].tolist()
+            groups = [(n, b[i], b[i + 1]) for i, n in enumerate(levels) if b[i + 1] > b[i]]
+        else:
+            groups = [(k, 0, idx.size)] if idx.size else []
         r0 = np.floor(rows)
         c0 = np.floor(cols)
         rot32 = rotation.astype(np.float32)
         w0, wy = self._beam.with_slope(q[:, 1], q[:, 2])
         base = box["amp"][idx] * _carrier(k2 * q[:, 2])
-        ns, starts = np.unique(need, return_index=True)
-        stops = np.append(starts[1:], need.size)
         return {
-            "groups": [(int(n), int(a), int(b)) for n, a, b in zip(ns, starts, stops, strict=True)],
+            "groups": groups,
             "qy": q[:, 1].astype(np.float32),
             "qz": q[:, 2].astype(np.float32),
             "gain": box["gain"][idx],
