@@ -847,26 +847,36 @@ class SimWorld:
             yield tiled[pick[i], r0 : r0 + h, c0 : c0 + w]
 
     def _to_grey(self, iq: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """8-bit frames: electronic noise, log compression, frame-grabber noise, rounding.
+
+        Frame by frame, so that each step's arrays stay in the cache (the same
+        element-wise operations in the same order as on the whole stack)."""
         im = self.imaging
         elec, grab = self._noise_pools()
         n = iq.shape[0]
         sig = np.float32(self._speckle_rms * 10 ** (im.noise_db / 20.0))
-        noisy = np.empty(iq.shape, np.complex64)
-        for i, field in enumerate(self._noise_windows(elec, n, rng)):
-            np.multiply(field, sig, out=noisy[i])
-            noisy[i] += iq[i]
         ref = self._speckle_rms * 10 ** (im.gain_db / 20.0)
-        g = log_compress(noisy, reference=ref, dynamic_range_db=im.dynamic_range_db)
-        del noisy
-        if im.grabber_noise:
-            gn = np.float32(im.grabber_noise)
-            tmp = np.empty(g.shape[1:], np.float32)
-            for i, field in enumerate(self._noise_windows(grab, n, rng)):
-                np.multiply(field, gn, out=tmp)
-                g[i] += tmp
-        np.rint(g, out=g)
-        np.clip(g, 0, 255, out=g)
-        return g.astype(np.uint8)
+        # the electronic noise's shifts are drawn before the grabber's (the generators
+        # draw all their shifts at their first frame)
+        elec_fields = self._noise_windows(elec, n, rng)
+        noisy = np.empty(iq.shape[1:], np.complex64)
+        np.multiply(next(elec_fields), sig, out=noisy)
+        grab_fields = self._noise_windows(grab, n, rng) if im.grabber_noise else None
+        gn = np.float32(im.grabber_noise)
+        tmp = np.empty(iq.shape[1:], np.float32)
+        out = np.empty(iq.shape, np.uint8)
+        for i in range(n):
+            if i:
+                np.multiply(next(elec_fields), sig, out=noisy)
+            noisy += iq[i]
+            g = log_compress(noisy, reference=ref, dynamic_range_db=im.dynamic_range_db)
+            if grab_fields is not None:
+                np.multiply(next(grab_fields), gn, out=tmp)
+                g += tmp
+            np.rint(g, out=g)
+            np.clip(g, 0, 255, out=g)
+            out[i] = g
+        return out
 
     # ------------------------------------------------------------------ ground truth
     def needle_mask(self) -> np.ndarray:
