@@ -149,13 +149,19 @@ class Tissue:
         i0 = np.floor(lo / t).astype(int)
         i1 = np.floor(hi / t).astype(int)
         key = (tuple(int(v) for v in i0), tuple(int(v) for v in i1))
-        tiles = [
+        return key, self.tiles_of(key)
+
+    @staticmethod
+    def tiles_of(key: tuple) -> list[tuple]:
+        """The tile keys of a tile range ``((ix0, iy0, iz0), (ix1, iy1, iz1))``, in the
+        order :meth:`in_box` concatenates them (a sub-range keeps its relative order)."""
+        (x0, y0, z0), (x1, y1, z1) = key
+        return [
             (ix, iy, iz)
-            for ix in range(key[0][0], key[1][0] + 1)
-            for iy in range(key[0][1], key[1][1] + 1)
-            for iz in range(max(key[0][2], 0), key[1][2] + 1)
+            for ix in range(x0, x1 + 1)
+            for iy in range(y0, y1 + 1)
+            for iz in range(max(z0, 0), z1 + 1)
         ]
-        return key, tiles
 
     def in_box(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """All scatterers of the tiles overlapping the world box ``[lo, hi]``."""

@@ -36,6 +36,8 @@ from ._scene import Tissue, make_needle, needle_reflectors, reflector_positions,
 
 __all__ = ["SimWorld"]
 
+_NODE_LEVELS = (3, 5)  # node counts below the most a scatterer may get (node_groups)
+
 _WALL_HALF_MM = 0.3  # half width of the needle-wall band used for calibration and CNR
 _BG_BAND_MM = (2.5, 5.0)  # in-plane distance band of the CNR background
 
@@ -118,7 +120,6 @@ class SimWorld:
         self._cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
         self._basis: tuple[tuple, dict] | None = None  # the last box's shear basis
         self._tile_basis: OrderedDict[tuple, dict[str, np.ndarray]] = OrderedDict()
-        self._grouped: tuple[tuple, dict] | None = None  # the last box sorted by nodes
         self._tiled_pools: dict[int, np.ndarray] = {}
         self._speckle_rms = 1.0
         self._needle_gain = 1.0
@@ -298,35 +299,77 @@ class SimWorld:
         zz_lo = im.depth_range_mm[0] - (self._mz + 1) * dz
         return x_lo, x_lo + (wp + 1) * dx, zz_lo, zz_lo + (hp + 1) * dz
 
+    # tiles added on each side (lateral, elevation) of a box that has to be built anew
+    _BOX_MARGIN_TILES = (0, 0)
     _BASIS_FIELDS = ("xyz", "xyz32", "amp", "gain", "swing", "rho", "tang")
 
-    def _box_basis(self, key: tuple, tiles: list[tuple]) -> dict[str, np.ndarray]:
+    def _box_basis(self, key: tuple, tiles: list[tuple], groups=None) -> dict[str, np.ndarray]:
         """World-frame shear basis of the scatterers of some tiles.
 
         It does not depend on the pose: it is computed once per tile (for the tiles not
         seen before, in one batch) and the box's arrays are the tiles' concatenated in
         the order of :meth:`Tissue.in_box`, so a closed loop whose poses cross tile
         boundaries pays for the new tiles only.  The box of the last pose is kept.
+
+        ``groups=(k, phi_ref)`` orders the box by the nodes each scatterer needs at ``k``
+        angles up to ``phi_ref`` (:func:`node_groups`; it depends on the scatterer, not
+        on the pose), each group in box order, with the group bounds in
+        ``box["levels"]`` and ``box["level_starts"]``: a pose's selection from it comes
+        out in the order a per-pose sort gave, without sorting per pose.
         """
+        bkey = (key, groups)
         got = self._basis
-        if got is not None and got[0] == key:
+        if got is not None and got[0] == bkey:
             return got[1]
         cache = self._tile_basis
         missing = [t for t in tiles if t not in cache]
-        if missing:
+        if missing or not tiles:
             self._add_tile_basis(missing)
         for t in tiles:
             cache.move_to_end(t)
-        if not tiles:  # a box above the skin: no tissue
-            self._add_tile_basis([])
+        if groups is None:
+            parts = {name: [cache[t][name] for t in tiles] for name in self._BASIS_FIELDS}
+        else:
+            levels, parts, sizes = self._grouped_parts(tiles, *groups)
         basis = {
-            name: np.concatenate([cache[t][name] for t in tiles] or [self._empty_basis[name]])
+            name: np.concatenate(parts[name] or [self._empty_basis[name]])
             for name in self._BASIS_FIELDS
         }
+        if groups is not None:
+            basis["levels"] = np.asarray(levels, np.int64)
+            basis["level_starts"] = np.cumsum([0, *sizes])
         while len(cache) > max(self.tissue.max_tiles, len(tiles)):
             cache.popitem(last=False)
-        self._basis = (key, basis)
+        self._basis = (bkey, basis)
         return basis
+
+    def _grouped_parts(self, tiles: list[tuple], k: int, phi_ref: float):
+        """Each tile's arrays split by node group (computed once per tile and grouping),
+        listed group by group, tile by tile: the levels, the parts and each group's size."""
+        k2 = 2.0 * self.imaging.k0_per_mm
+        levels = sorted({n for n in _NODE_LEVELS if n < k} | {k})
+        gkey = (k, phi_ref)
+        cache = self._tile_basis
+        for t in tiles:
+            entry = cache[t]
+            if entry.get("_groups", (None,))[0] == gkey:
+                continue
+            need = node_groups(entry["swing"] * (k2 * phi_ref), k, levels=_NODE_LEVELS)
+            idx = [np.flatnonzero(need == n) for n in levels]
+            perm = np.concatenate(idx)
+            cuts = np.cumsum([len(i) for i in idx])[:-1]
+            entry["_groups"] = (
+                gkey,
+                {name: np.split(entry[name][perm], cuts) for name in self._BASIS_FIELDS},
+            )
+        parts = {
+            name: [cache[t]["_groups"][1][name][j] for j in range(len(levels)) for t in tiles]
+            for name in self._BASIS_FIELDS
+        }
+        sizes = [
+            sum(len(cache[t]["_groups"][1]["amp"][j]) for t in tiles) for j in range(len(levels))
+        ]
+        return levels, parts, sizes
 
     def _add_tile_basis(self, tiles: list[tuple]) -> None:
         """Compute the shear basis of these tiles' scatterers in one batch."""
@@ -377,35 +420,27 @@ class SimWorld:
             [[x, y, z] for x in (x_lo, x_hi) for y in (-ext, ext) for z in (zz_lo, zz_hi)]
         )
         world_c = corners @ rotation.T + position
-        key, tiles = self.tissue.box_tiles(world_c.min(axis=0), world_c.max(axis=0))
-        box = self._box_basis(key, tiles)
-        if groups is not None:
-            box = self._grouped_box(key, box, *groups)
+        key, _tiles = self.tissue.box_tiles(world_c.min(axis=0), world_c.max(axis=0))
+        key = self._covering_box(key)
+        box = self._box_basis(key, self.tissue.tiles_of(key), groups)
         y_axis = rotation[:, 1]
         qy = box["xyz32"] @ y_axis.astype(np.float32) - np.float32(position @ y_axis)
         return box, np.flatnonzero(np.abs(qy) <= ext + 0.25)
 
-    def _grouped_box(self, key: tuple, box: dict, k: int, phi_ref: float) -> dict:
-        """The box's scatterers sorted (stably) by the nodes they need at ``k`` angles up
-        to ``phi_ref`` (:func:`node_groups`), which depends on the box, not on the pose.
-
-        A pose's selection from it comes out group by group, each in box order: the
-        order the per-pose sort gave, without sorting each pose.
-        """
-        gkey = (key, int(k), float(phi_ref))
-        got = self._grouped
-        if got is not None and got[0] == gkey:
-            return got[1]
-        k2 = 2.0 * self.imaging.k0_per_mm
-        need = node_groups(box["swing"] * (k2 * phi_ref), k)
-        levels = np.unique(need)
-        parts = [np.flatnonzero(need == n) for n in levels]
-        perm = np.concatenate(parts)
-        out = {name: box[name][perm] for name in self._BASIS_FIELDS}
-        out["levels"] = levels
-        out["level_starts"] = np.cumsum([0] + [len(p) for p in parts])
-        self._grouped = (gkey, out)
-        return out
+    def _covering_box(self, key: tuple) -> tuple:
+        """A tile range that holds ``key``'s: the last box's while it does, else ``key``'s
+        grown by ``_BOX_MARGIN_TILES`` laterally and in elevation, so that the next poses
+        of a closed loop (small moves) find their tiles in it.  A pose's scatterers are
+        then the same, in the same order (tiles keep their relative order in a larger
+        range), so the images do not depend on which box held them."""
+        got = self._basis
+        if got is not None:
+            (a0, a1), (b0, b1) = got[0][0], key
+            if all(a0[i] <= b0[i] and b1[i] <= a1[i] for i in range(3)):
+                return got[0][0]
+        mx, my = self._BOX_MARGIN_TILES
+        (x0, y0, z0), (x1, y1, z1) = key
+        return ((x0 - mx, y0 - my, z0), (x1 + mx, y1 + my, z1))
 
     def _slab_scatterers(self, rotation, position):
         """Tissue scatterers near the image slab: probe-frame positions (float64),
