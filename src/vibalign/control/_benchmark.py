@@ -120,6 +120,8 @@ def reference_configs(
     seed: int = 99_991,
     axes=("translation", "rotation"),
     geometry: str = "inplane",
+    workers: int = 1,
+    scheduler: str | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Calibrate each axis once on a reference world (its own tissue seed).
 
@@ -127,20 +129,37 @@ def reference_configs(
     the trial's needle; ``e_max`` is left to the running maximum (each trial is a new
     insertion whose peak energy is unknown).  The reference needle has the default
     angle and depth and, for ``geometry="inplane"``, enters 5 mm beyond the array.
+    The axes are independent tasks: ``workers``/``scheduler`` run them side by side
+    (see :func:`map_tasks`), with the same result.
     """
     _check_geometry(geometry)
+    todo = [axis.value for axis in Axis if axis.value in axes]
+    n = len(todo)
+    done = map_tasks(
+        _reference_axis,
+        todo,
+        [preset] * n,
+        [strategy] * n,
+        [seed] * n,
+        [geometry] * n,
+        workers=max(1, min(workers, n)),
+        scheduler=scheduler,
+    )
+    return dict(zip(todo, done, strict=True))
+
+
+def _reference_axis(
+    axis: str, preset: str, strategy: str, seed: int, geometry: str
+) -> dict[str, Any]:
+    """One axis of :func:`reference_configs` (top-level so that workers can run it)."""
     from ..hardware._worlds import sim_world
     from ._calibrate import calibrate
 
-    out = {}
-    for axis in Axis:
-        if axis.value not in axes:
-            continue
-        w = sim_world(seed=seed, preset=preset, **_placement(geometry, 5.0, preset))
-        cal = calibrate(w.robot, w.source, w.vibrator, axis=axis, config=RestoreConfig(axis=axis))
-        cfg = cal.config.replace(e_max=None, strategy=strategy)
-        out[axis.value] = {"config": cfg.to_dict(), "calibration": cal.summary()}
-    return out
+    axis = Axis(axis)
+    w = sim_world(seed=seed, preset=preset, **_placement(geometry, 5.0, preset))
+    cal = calibrate(w.robot, w.source, w.vibrator, axis=axis, config=RestoreConfig(axis=axis))
+    cfg = cal.config.replace(e_max=None, strategy=strategy)
+    return {"config": cfg.to_dict(), "calibration": cal.summary()}
 
 
 def run_trial(spec: dict[str, Any], config: dict[str, Any]) -> dict[str, Any]:
@@ -295,7 +314,14 @@ def run_paper_benchmark(
     scheduler = check_scheduler(scheduler)
     t0 = time.perf_counter()
     axes = tuple(Axis(a).value for a in axes)
-    configs = reference_configs(preset=preset, strategy=strategy, axes=axes, geometry=geometry)
+    configs = reference_configs(
+        preset=preset,
+        strategy=strategy,
+        axes=axes,
+        geometry=geometry,
+        workers=workers,
+        scheduler=scheduler,
+    )
     specs = trial_specs(trials, seed=seed, preset=preset, axes=axes, geometry=geometry)
     if log:
         where = f"Dask {scheduler}" if scheduler else f"{workers} worker(s)"
