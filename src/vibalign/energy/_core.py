@@ -47,9 +47,9 @@ _MATMUL_BINS_PER_LOG2T = 6.0
 # 4 MB of float64 (8192 pixels at T = 60), the fastest of 512..8192 pixels measured on the
 # shared 2-core machine (uint8 and float32 input, 480 x 640 x 60).
 _CHUNK_ELEMENTS = 8192 * 60
-# Float32 input: blocks of 4096 pixels at T = 60 (about 1 MB of float32), the fastest of
-# 2048..16384 measured the same way.
-_CHUNK_ELEMENTS_F32 = 4096 * 60
+# Float32 input: blocks of 8192 pixels at T = 60 (about 2 MB of float32), the fastest of
+# 2048..16384 measured the same way (benchmarks/bench_energy.py, 2026-12-16).
+_CHUNK_ELEMENTS_F32 = 8192 * 60
 
 
 def validate_band(band, *, fs: float | None = None) -> tuple[float, float]:
@@ -289,32 +289,56 @@ def _project_chunks(x2d: np.ndarray, mat: np.ndarray) -> np.ndarray:
     return out
 
 
-def _project_float32(x2d: np.ndarray, mat: np.ndarray) -> np.ndarray:
+def _project_float32(x2d: np.ndarray, mat: np.ndarray, weights: np.ndarray | None = None):
     """``mat @ x2d`` for float32 input without a float64 copy of the frames.
 
-    Per cache-sized block of pixels, each pixel's mean over time is subtracted (in
+    Per cache-sized block of pixels, each pixel's first frame is subtracted (in
     float32) and the product is a float32 matrix product: the rows of an in-band bin sum
     to zero, so the offset changes nothing but the rounding, and without it the float32
     sums carry the error of the large mean level (measured: <= 1e-6 of the reference,
-    benchmarks/bench_energy.py).  A DC row gets its share of the offset back.
+    benchmarks/bench_energy.py).  The first frame, not the mean, because it costs no
+    pass of its own; any per-pixel value inside the signal's range does.  A DC row gets
+    its share of the offset back.
+
+    With ``weights`` (``(K,)``, one per bin; ``mat`` = cosine rows then sine rows) the
+    block's band power ``sum_k w_k (re_k^2 + im_k^2)`` is formed in float64 while the
+    block is in the cache, and that ``(H*W,)`` sum is returned instead of the product.
     """
     t, n_pix = x2d.shape
     step = max(64, _CHUNK_ELEMENTS_F32 // t)
     m32 = mat.astype(np.float32)
     rowsum = mat.sum(axis=1)
     has_dc = bool(np.any(np.abs(rowsum) > 1e-9 * t))
-    out = np.empty((mat.shape[0], n_pix))
+    k = mat.shape[0] // 2
+    if weights is None:
+        out = np.empty((mat.shape[0], n_pix))
+    else:
+        out = np.empty(n_pix)
+        sq = np.empty((mat.shape[0], min(step, n_pix)))
     buf = np.empty((t, min(step, n_pix)), np.float32)
     res = np.empty((mat.shape[0], min(step, n_pix)), np.float32)
     for a in range(0, n_pix, step):
         b = min(a + step, n_pix)
         chunk, r = buf[:, : b - a], res[:, : b - a]
-        shift = np.mean(x2d[:, a:b], axis=0, dtype=np.float32)
+        shift = x2d[0, a:b]
         np.subtract(x2d[:, a:b], shift, out=chunk)
         np.matmul(m32, chunk, out=r)
-        out[:, a:b] = r
+        if weights is None:
+            out[:, a:b] = r
+            if has_dc:
+                out[:, a:b] += rowsum[:, None] * shift.astype(np.float64)[None, :]
+            continue
+        p = sq[:, : b - a]
+        p[...] = r
         if has_dc:
-            out[:, a:b] += rowsum[:, None] * shift.astype(np.float64)[None, :]
+            p += rowsum[:, None] * shift.astype(np.float64)[None, :]
+        np.multiply(p, p, out=p)
+        blk = out[a:b]
+        np.add(p[0], p[k], out=blk)
+        if weights[0] != 1.0:
+            blk *= weights[0]
+        for i in range(1, k):
+            blk += weights[i] * (p[i] + p[k + i])
     return out
 
 
@@ -322,6 +346,11 @@ def _energy_fast(x: np.ndarray, bins: np.ndarray) -> np.ndarray:
     t, h, w = x.shape
     x2d = x.reshape(t, h * w)
     weights = _bin_weights(bins, t)
+    if bins.size <= _MATMUL_BINS_PER_LOG2T * math.log2(t) and x.dtype == np.float32:
+        with _one_blas_thread():  # the band power per cache-sized block (no (2K, N) array)
+            heat = _project_float32(x2d, dft_matrix(bins, t), weights)
+        heat /= t
+        return heat.reshape(h, w)
     if bins.size <= _MATMUL_BINS_PER_LOG2T * math.log2(t):
         proj = _project(x2d, dft_matrix(bins, t))  # (2K, H*W): Re X_k, -Im X_k
         k = bins.size
