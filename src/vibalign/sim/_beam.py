@@ -145,9 +145,10 @@ class ElevationBeam:
         near = t00 + (t10 - t00) * tz  # the two table columns, interpolated in depth
         far = t01 + (t11 - t01) * tz
         inside = ay <= self.extent_mm
-        w = np.where(inside, near + (far - near) * ty, 0).astype(np.complex64)
+        step = far - near
+        w = np.where(inside, near + step * ty, 0).astype(np.complex64, copy=False)
         sign = np.where(y_mm < 0, np.float32(-1.0 / self._dy), np.float32(1.0 / self._dy))
-        slope = np.where(inside, (far - near) * sign, 0).astype(np.complex64)
+        slope = np.where(inside, step * sign, 0).astype(np.complex64, copy=False)
         return w, slope
 
     def fwhm_mm(self, z_mm: float) -> float:
