@@ -236,11 +236,12 @@ def log_compress(iq, *, reference: float, dynamic_range_db: float) -> np.ndarray
     p = np.multiply(re, re, dtype=np.float32)
     im = iq.imag
     p += np.multiply(im, im, dtype=np.float32)
-    # in place, the same operations in the same order as the expression
-    # (10 log10(max(p, 1e-30)) - 20 log10(ref) + DR) * 255 / DR, clipped to [0, 255]
+    # in place: (10 log10(max(p, 1e-30)) - 20 log10(ref) + DR) * 255 / DR, clipped to
+    # [0, 255]; 10 log10(p) as (10 / ln 10) ln(p): numpy's float32 log is vectorised, its
+    # log10 is not (2.5x slower measured, the same to a few float32 ulps)
     np.maximum(p, np.float32(1e-30), out=p)
-    np.log10(p, out=p)
-    p *= np.float32(10.0)
+    np.log(p, out=p)
+    p *= np.float32(10.0 / math.log(10.0))
     p -= np.float32(20 * math.log10(reference))
     p += np.float32(dynamic_range_db)
     p *= np.float32(255.0 / dynamic_range_db)
