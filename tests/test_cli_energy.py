@@ -292,3 +292,15 @@ def test_lossy_codec_warns(tmp_path):
         assert ("lossy codec" in r.stderr) is lossy
         if lossy:
             assert len(r.stderr.strip().splitlines()) == 1 and "FFV1" in r.stderr
+
+
+def test_device_cuda_without_cupy_exits_2_with_one_line(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "cupy", None)  # as if CuPy were not installed
+    _sample(tmp_path / "s.npy")
+    r = _run(tmp_path / "s.npy", "--fps", FS, "--device", "cuda")
+    assert r.exit_code == 2
+    assert "CuPy is not installed" in r.stderr and "Traceback" not in r.stderr
+    r = _run(tmp_path / "s.npy", "--fps", FS, "--device", "tpu")
+    assert r.exit_code == 2 and "device: expected one of cpu, cuda" in r.stderr
+    r = _run(tmp_path / "s.npy", "--fps", FS, "--device", "cpu", "--json")
+    assert r.exit_code == 0 and json.loads(r.stdout)["metric"] > 0

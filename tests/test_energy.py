@@ -302,3 +302,51 @@ def test_float32_products_keep_a_dc_bin_and_a_large_offset(monkeypatch):
             x.astype(np.float64), fs=30.0, band=band, inclusive=inclusive, method="reference"
         )
         assert _rel(a, ref) < 1e-5
+
+
+# -- the array-module (xp) path behind device="cuda", run with numpy as the module ----------
+@pytest.mark.parametrize("dtype", [np.float32, np.uint8, np.uint16, np.float64])
+@pytest.mark.parametrize(("band", "inclusive"), [((1.5, 2.5), False), ((0.0, 3.0), True)])
+def test_xp_path_with_numpy_matches_the_cpu_path(dtype, band, inclusive):
+    from vibalign.energy import _core
+
+    rng = np.random.default_rng(11)
+    t = np.arange(60) / 30.0
+    x = 120 + rng.normal(0, 20, (60, 9, 70)) + 8 * np.sin(2 * np.pi * 2 * t)[:, None, None]
+    x = np.clip(x, 0, 255).astype(dtype)
+    bins = _core.band_bins(60, 30.0, band, inclusive=inclusive)
+    cpu = bandpass_energy(x, fs=30.0, band=band, inclusive=inclusive)
+    ref = bandpass_energy(x, fs=30.0, band=band, inclusive=inclusive, method="reference")
+    step = _core._CHUNK_ELEMENTS_F32 // 60  # the CPU's blocks
+    blocked = _core._energy_xp(x, bins, np, step=step)
+    whole = _core._energy_xp(x, bins, np)  # one block, as on a GPU
+    assert blocked.shape == whole.shape == (9, 70) and blocked.dtype == np.float64
+    if dtype in (np.float32, np.float64):  # the same code, the same numbers
+        assert np.array_equal(blocked, cpu)
+    else:  # integers: float32 products on the device, float64 conversion on the CPU
+        assert _rel(blocked, cpu) < 1e-6
+    assert _rel(whole, cpu) < 1e-6 and _rel(whole, ref) < 1e-5
+
+
+def test_xp_path_keeps_wide_bands_and_large_offsets():
+    from vibalign.energy import _core
+
+    rng = np.random.default_rng(12)
+    x = (1e4 + rng.normal(0, 2, (60, 6, 50))).astype(np.float32)
+    for band in ((1.5, 2.5), (1.0, 14.0)):  # matrix product, then the rfft
+        bins = _core.band_bins(60, 30.0, band)
+        ref = bandpass_energy(x.astype(np.float64), fs=30.0, band=band, method="reference")
+        assert _rel(_core._energy_xp(x, bins, np), ref) < 1e-5
+
+
+def test_device_cuda_without_cupy_is_one_clear_error(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "cupy", None)  # import cupy raises ImportError
+    x = np.zeros((60, 4, 4), np.float32)
+    with pytest.raises(InputError, match="CuPy is not installed; pip install cupy-cuda12x"):
+        bandpass_energy(x, fs=30.0, device="cuda")
+    with pytest.raises(InputError, match="device: expected one of cpu, cuda"):
+        bandpass_energy(x, fs=30.0, device="tpu")
+    with pytest.raises(InputError, match="runs method 'fast' only"):
+        bandpass_energy(x, fs=30.0, device="cuda", method="reference")

@@ -191,6 +191,14 @@ def energy(
             "(loopback when only PORT is given), e.g. for 3D Slicer.",
         ),
     ] = None,
+    device: Annotated[
+        str,
+        typer.Option(
+            "--device",
+            help="cpu, or cuda: the paper heatmaps on the GPU with CuPy (optional; "
+            "--metric paper only, no frequency or standard error).",
+        ),
+    ] = "cpu",
     json_output: Annotated[
         bool, typer.Option("--json", help="Print exactly one JSON object on stdout.")
     ] = False,
@@ -198,16 +206,25 @@ def energy(
     """Vibration-energy metric E_avg (paper eq. 3) of a recorded input."""
     from ..energy import (
         METHODS,
+        EnergyEstimate,
         StreamingEnergy,
+        bandpass_energy,
+        energy_metric,
         frame_interval_jitter,
         min_frames,
         validate_band,
         vibration_energy,
     )
+    from ..energy._xp import array_module, check_device
 
     band = validate_band(band)
     if metric_name not in METHODS:
         raise InputError(f"--metric must be one of {', '.join(METHODS)}, got {metric_name!r}")
+    device = check_device(device)
+    if device != "cpu":
+        if metric_name != "paper" or live is not None:
+            raise InputError(f"--device {device} computes --metric paper of a recording only")
+        array_module(device)  # CuPy and a GPU are there, or one line saying what is missing
     if metric_name == "lockin" and reference is None and live is None:
         raise InputError("--metric lockin needs --reference FILE.csv (the motor readback)")
     if metric_name == "tracked" and reference is not None:
@@ -267,6 +284,12 @@ def energy(
     times = batch.timestamps
 
     def measure(lo: int, hi: int):
+        if device != "cpu":
+            heat = bandpass_energy(
+                frames[lo:hi], fs=fs, band=band, inclusive=inclusive, device=device
+            )
+            nan = float("nan")
+            return EnergyEstimate(heat, energy_metric(heat), nan, nan, "paper", n_frames=hi - lo)
         ts = None if times is None else times[lo:hi]
         return vibration_energy(
             frames[lo:hi],

@@ -289,7 +289,9 @@ def _project_chunks(x2d: np.ndarray, mat: np.ndarray) -> np.ndarray:
     return out
 
 
-def _project_float32(x2d: np.ndarray, mat: np.ndarray, weights: np.ndarray | None = None):
+def _project_float32(
+    x2d: np.ndarray, mat: np.ndarray, weights=None, *, xp=np, step: int | None = None
+):
     """``mat @ x2d`` for float32 input without a float64 copy of the frames.
 
     Per cache-sized block of pixels, each pixel's first frame is subtracted (in
@@ -303,43 +305,83 @@ def _project_float32(x2d: np.ndarray, mat: np.ndarray, weights: np.ndarray | Non
     With ``weights`` (``(K,)``, one per bin; ``mat`` = cosine rows then sine rows) the
     block's band power ``sum_k w_k (re_k^2 + im_k^2)`` is formed in float64 while the
     block is in the cache, and that ``(H*W,)`` sum is returned instead of the product.
+
+    Written against the array module ``xp`` (numpy or CuPy, see :mod:`._xp`): ``x2d`` is
+    an ``xp`` array, ``step`` the pixels per block (default: cache-sized; on a GPU one
+    block of all pixels).
     """
     t, n_pix = x2d.shape
-    step = max(64, _CHUNK_ELEMENTS_F32 // t)
-    m32 = mat.astype(np.float32)
-    rowsum = mat.sum(axis=1)
-    has_dc = bool(np.any(np.abs(rowsum) > 1e-9 * t))
+    step = max(64, _CHUNK_ELEMENTS_F32 // t) if step is None else max(1, int(step))
+    m32 = xp.asarray(mat.astype(np.float32))
+    rowsum_host = mat.sum(axis=1)
+    has_dc = bool(np.any(np.abs(rowsum_host) > 1e-9 * t))
+    rowsum = xp.asarray(rowsum_host)[:, None]
     k = mat.shape[0] // 2
     if weights is None:
-        out = np.empty((mat.shape[0], n_pix))
+        out = xp.empty((mat.shape[0], n_pix))
     else:
-        out = np.empty(n_pix)
-        sq = np.empty((mat.shape[0], min(step, n_pix)))
-    buf = np.empty((t, min(step, n_pix)), np.float32)
-    res = np.empty((mat.shape[0], min(step, n_pix)), np.float32)
+        weights = [float(v) for v in weights]
+        out = xp.empty(n_pix)
+        sq = xp.empty((mat.shape[0], min(step, n_pix)))
+    buf = xp.empty((t, min(step, n_pix)), xp.float32)
+    res = xp.empty((mat.shape[0], min(step, n_pix)), xp.float32)
     for a in range(0, n_pix, step):
         b = min(a + step, n_pix)
         chunk, r = buf[:, : b - a], res[:, : b - a]
         shift = x2d[0, a:b]
-        np.subtract(x2d[:, a:b], shift, out=chunk)
-        np.matmul(m32, chunk, out=r)
+        xp.subtract(x2d[:, a:b], shift, out=chunk)
+        xp.matmul(m32, chunk, out=r)
         if weights is None:
             out[:, a:b] = r
             if has_dc:
-                out[:, a:b] += rowsum[:, None] * shift.astype(np.float64)[None, :]
+                out[:, a:b] += rowsum * shift.astype(xp.float64)[None, :]
             continue
         p = sq[:, : b - a]
         p[...] = r
         if has_dc:
-            p += rowsum[:, None] * shift.astype(np.float64)[None, :]
-        np.multiply(p, p, out=p)
+            p += rowsum * shift.astype(xp.float64)[None, :]
+        xp.multiply(p, p, out=p)
         blk = out[a:b]
-        np.add(p[0], p[k], out=blk)
+        xp.add(p[0], p[k], out=blk)
         if weights[0] != 1.0:
             blk *= weights[0]
         for i in range(1, k):
             blk += weights[i] * (p[i] + p[k + i])
     return out
+
+
+def _energy_xp(x: np.ndarray, bins: np.ndarray, xp, *, step: int | None = None) -> np.ndarray:
+    """:func:`_energy_fast` on the device of the array module ``xp`` (numpy or CuPy).
+
+    The frames go to the device in their own dtype (uint8 moves a quarter of float32's
+    bytes) and become float32 there -- exact for 8- and 16-bit integers and float32 --
+    then take the float32 path of :func:`_project_float32` in one block (``step``
+    pixels per block if given).  Float64 and wider integers stay float64.  Returns the
+    ``(H, W)`` float64 heatmap on the host.
+    """
+    t, h, w = x.shape
+    with _one_blas_thread() if xp is np else contextlib.nullcontext():
+        return _energy_xp_run(x, bins, xp, step)
+
+
+def _energy_xp_run(x, bins, xp, step):
+    from ._xp import to_host
+
+    t, h, w = x.shape
+    weights = _bin_weights(bins, t)
+    x2d = xp.asarray(np.ascontiguousarray(x).reshape(t, h * w))
+    exact32 = x.dtype == np.float32 or (np.issubdtype(x.dtype, np.integer) and x.itemsize <= 2)
+    if bins.size <= _MATMUL_BINS_PER_LOG2T * math.log2(t) and exact32:
+        x32 = x2d if x2d.dtype == xp.float32 else x2d.astype(xp.float32)
+        heat = _project_float32(x32, dft_matrix(bins, t), weights, xp=xp, step=step or h * w)
+    elif bins.size <= _MATMUL_BINS_PER_LOG2T * math.log2(t):
+        proj = xp.asarray(dft_matrix(bins, t)) @ x2d.astype(xp.float64)
+        k = bins.size
+        heat = xp.asarray(weights) @ (proj[:k] ** 2 + proj[k:] ** 2)
+    else:
+        spec = xp.fft.rfft(x2d.astype(xp.float64), axis=0)[xp.asarray(bins)]
+        heat = xp.asarray(weights) @ (spec.real**2 + spec.imag**2)
+    return to_host(heat).reshape(h, w) / t
 
 
 def _energy_fast(x: np.ndarray, bins: np.ndarray) -> np.ndarray:
@@ -381,6 +423,7 @@ def bandpass_energy(
     method: str = "fast",
     inclusive: bool = False,
     channel_order: str = "rgb",
+    device: str = "cpu",
 ) -> np.ndarray:
     """Per-pixel vibration energy of the intensity series inside a frequency band.
 
@@ -403,6 +446,10 @@ def bandpass_energy(
         ``True`` keeps ``f_low <= |f| <= f_high``.
     channel_order : {"rgb", "bgr"}
         Channel order of colour frames.
+    device : {"cpu", "cuda"}
+        Where the fast method runs: ``"cuda"`` uses CuPy on the current GPU (optional,
+        ``pip install cupy-cuda12x``; float32 products with float64 band power, within
+        1e-6 of the CPU), with the same code as the CPU path (see :mod:`._xp`).
 
     Returns
     -------
@@ -419,6 +466,12 @@ def bandpass_energy(
     lo, hi = validate_band(band, fs=fs)
     if method not in ("fast", "reference"):
         raise InputError(f"method must be 'fast' or 'reference', got {method!r}")
+    from ._xp import array_module, check_device
+
+    device = check_device(device)
+    if device != "cpu" and method != "fast":
+        raise InputError(f"device {device!r} runs method 'fast' only, got method {method!r}")
+    xp = array_module(device)
     x = _as_frames(frames, channel_order=channel_order)
     t = x.shape[0]
     bins = band_bins(t, fs, (lo, hi), inclusive=inclusive)
@@ -426,6 +479,8 @@ def bandpass_energy(
     with np.errstate(invalid="ignore", over="ignore"):  # non-finite input: checked below
         if method == "reference":
             heat = _energy_reference(x, fs, bins)
+        elif xp is not np:
+            heat = _energy_xp(x, bins, xp)
         else:
             heat = _energy_fast(x, bins)
     return _check_finite(heat, x)
