@@ -10,7 +10,11 @@ Also the crossover between the matrix product and an rfft as the band widens, wh
 Writes ``benchmarks/results/energy.json`` and prints a table.  Timings are medians over
 ``--repeats`` runs; on a shared machine run it when the load is low (``uptime``).
 
-    python benchmarks/bench_energy.py [--repeats 5] [--no-crossover]
+    python benchmarks/bench_energy.py [--repeats 5] [--no-crossover] [--device cuda]
+
+``--device cuda`` adds the CuPy path of ``bandpass_energy(device="cuda")`` (frames copied
+to the GPU in their own dtype, heatmap copied back, both included), side by side with the
+CPU's fast method in the same run.
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ T, H, W, FS, BAND = 60, 480, 640, 30.0, (1.5, 2.5)
 TARGETS = {
     "fast_vs_reference": 20.0,
     "fast_vs_floor": 3.0,
-    "stream_ms_per_frame": 2.0,
+    "stream_ms_per_frame": 1.0,
     "tracked_vs_fast": 2.0,
 }
 
@@ -156,6 +160,35 @@ def bench_stream(dtype, repeats: int, pushes: int = 240) -> dict:
     }
 
 
+def bench_device(device: str, repeats: int) -> list[dict]:
+    """``bandpass_energy(device=...)`` next to the CPU fast method, interleaved."""
+    rows = []
+    for dtype in (np.float32, np.uint8):
+        x = _frames(dtype)
+        on_cpu = bandpass_energy(x, fs=FS, band=BAND)
+        on_dev = bandpass_energy(x, fs=FS, band=BAND, device=device)  # warm-up (plans, pools)
+        pairs = []
+        for _ in range(2 * repeats + 1):
+            t0 = time.perf_counter()
+            bandpass_energy(x, fs=FS, band=BAND)
+            t1 = time.perf_counter()
+            bandpass_energy(x, fs=FS, band=BAND, device=device)
+            t2 = time.perf_counter()
+            pairs.append((t1 - t0, t2 - t1))
+        pa = np.array(pairs)
+        rows.append(
+            {
+                "dtype": np.dtype(dtype).name,
+                "device": device,
+                "cpu_ms": 1e3 * float(np.median(pa[:, 0])),
+                "device_ms": 1e3 * float(np.median(pa[:, 1])),
+                "cpu_vs_device": float(np.median(pa[:, 0] / pa[:, 1])),
+                "max_rel_diff_vs_cpu": float(np.max(np.abs(on_dev - on_cpu)) / np.max(on_cpu)),
+            }
+        )
+    return rows
+
+
 def bench_crossover(repeats: int) -> list[dict]:
     """Matrix product vs rfft (both float64, from float32 input) as the band widens."""
     h, w = 120, 160
@@ -177,6 +210,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--no-crossover", action="store_true")
+    ap.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "energy.json"))
     args = ap.parse_args()
 
@@ -185,6 +219,7 @@ def main() -> None:
     stream = [bench_stream(d, args.repeats) for d in (np.uint8, np.float32)]
     vib_stream = [bench_vibration_stream(m) for m in ("tracked", "lockin")]
     cross = [] if args.no_crossover else bench_crossover(args.repeats)
+    dev = bench_device(args.device, args.repeats) if args.device != "cpu" else []
     result = {
         "shape": [T, H, W],
         "fs": FS,
@@ -195,6 +230,7 @@ def main() -> None:
         "streaming": stream,
         "vibration_streaming": vib_stream,
         "crossover": cross,
+        "device": dev,
         "machine": {
             "cpus": os.cpu_count(),
             "platform": platform.platform(),
@@ -254,6 +290,11 @@ def main() -> None:
                 f"  band {r['band'][0]:g}-{r['band'][1]:g} Hz{'':18}{r['T']:4d} {r['bins']:4d} "
                 f"{r['matmul_ms']:7.1f}ms {r['rfft_ms']:7.1f}ms"
             )
+    for r in dev:
+        print(
+            f"{r['device']} {r['dtype']:8} cpu {r['cpu_ms']:6.1f}ms device {r['device_ms']:6.1f}ms "
+            f"cpu/device {r['cpu_vs_device']:5.2f}x  max rel diff {r['max_rel_diff_vs_cpu']:.1e}"
+        )
     print(f"wrote {out}")
 
 
