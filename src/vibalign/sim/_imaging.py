@@ -9,8 +9,10 @@ import numpy as np
 import scipy.fft
 
 __all__ = [
+    "add_cell_moments",
     "barycentric_weights",
     "chebyshev_nodes",
+    "combine_cell_moments",
     "fourier_shift",
     "log_compress",
     "node_groups",
@@ -179,19 +181,31 @@ def splat_cells(cell, fr, fc, values, shape) -> np.ndarray:
     """
     h, w = shape
     k = values.shape[0]
-    cells = h * w
+    moments = np.zeros((4, k * h * w), np.complex64)
+    add_cell_moments(moments, cell, fr, fc, values, h * w)
+    return combine_cell_moments(moments, k, shape)
+
+
+def add_cell_moments(moments, cell, fr, fc, values, cells: int) -> None:
+    """Accumulate the four moments of :func:`splat_cells` of some points into ``moments``.
+
+    ``moments`` is ``(4, K * cells)`` complex64; calling this for consecutive runs of the
+    points adds them in the same order as one call for all (the same sums, bit for bit).
+    """
+    k = values.shape[0]
     idx = (np.arange(k)[:, None] * cells + np.asarray(cell)).ravel()
-
-    def moment(v):
-        out = np.zeros(k * cells, np.complex64)
-        np.add.at(out, idx, v.ravel())  # unbuffered, and faster than bincount (numpy >= 1.25)
-        return out.reshape(k, h, w)
-
     v_r = values * fr
-    m0 = moment(values)
-    m1 = moment(v_r)
-    m2 = moment(values * fc)
-    m3 = moment(v_r * fc)
+    # unbuffered, and faster than bincount (numpy >= 1.25)
+    np.add.at(moments[0], idx, values.ravel())
+    np.add.at(moments[1], idx, v_r.ravel())
+    np.add.at(moments[2], idx, (values * fc).ravel())
+    np.add.at(moments[3], idx, (v_r * fc).ravel())
+
+
+def combine_cell_moments(moments, k: int, shape) -> np.ndarray:
+    """The ``(K, H, W)`` grids of :func:`splat_cells` from its accumulated moments."""
+    h, w = shape
+    m0, m1, m2, m3 = (m.reshape(k, h, w) for m in moments)
     grid = m0 - m1 - m2 + m3
     grid[:, 1:, :] += (m1 - m3)[:, :-1, :]
     grid[:, :, 1:] += (m2 - m3)[:, :, :-1]

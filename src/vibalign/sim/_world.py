@@ -22,14 +22,15 @@ from ._config import (
     split_overrides,
 )
 from ._imaging import (
+    add_cell_moments,
     barycentric_weights,
     chebyshev_nodes,
+    combine_cell_moments,
     fourier_shift,
     log_compress,
     node_groups,
     nodes_needed,
     psf_transfer,
-    splat_cells,
     splat_iq,
 )
 from ._scene import Tissue, make_needle, needle_reflectors, reflector_positions, shear_basis
@@ -350,18 +351,31 @@ class SimWorld:
         levels = sorted({n for n in _NODE_LEVELS if n < k} | {k})
         gkey = (k, phi_ref)
         cache = self._tile_basis
-        for t in tiles:
-            entry = cache[t]
-            if entry.get("_groups", (None,))[0] == gkey:
-                continue
-            need = node_groups(entry["swing"] * (k2 * phi_ref), k, levels=_NODE_LEVELS)
-            idx = [np.flatnonzero(need == n) for n in levels]
-            perm = np.concatenate(idx)
-            cuts = np.cumsum([len(i) for i in idx])[:-1]
-            entry["_groups"] = (
-                gkey,
-                {name: np.split(entry[name][perm], cuts) for name in self._BASIS_FIELDS},
-            )
+        todo = [t for t in tiles if cache[t].get("_groups", (None,))[0] != gkey]
+        if todo:  # in one batch: sort by (tile, group), stably, then slice per tile
+            n_lev = len(levels)
+            sizes_t = [len(cache[t]["amp"]) for t in todo]
+            swing = np.concatenate([cache[t]["swing"] for t in todo])
+            need = node_groups(swing * (k2 * phi_ref), k, levels=_NODE_LEVELS)
+            level_of = np.searchsorted(np.asarray(levels), need)
+            owner = np.repeat(np.arange(len(todo)), sizes_t)
+            key = (owner * n_lev + level_of).astype(np.int32)
+            perm = np.argsort(key, kind="stable")
+            bounds = np.concatenate([[0], np.cumsum(np.bincount(key, minlength=len(todo) * n_lev))])
+            bounds = bounds.tolist()
+            fields = {
+                name: np.concatenate([cache[t][name] for t in todo])[perm]
+                for name in self._BASIS_FIELDS
+            }
+            for i, t in enumerate(todo):
+                cuts = bounds[i * n_lev : (i + 1) * n_lev + 1]
+                cache[t]["_groups"] = (
+                    gkey,
+                    {
+                        name: [v[cuts[j] : cuts[j + 1]] for j in range(n_lev)]
+                        for name, v in fields.items()
+                    },
+                )
         parts = {
             name: [cache[t]["_groups"][1][name][j] for j in range(len(levels)) for t in tiles]
             for name in self._BASIS_FIELDS
@@ -401,10 +415,11 @@ class SimWorld:
             "rho": rho[out].astype(np.float32),
             "tang": tang[out].astype(np.float32),
         }
-        cuts = np.cumsum(np.bincount(owner[out], minlength=len(parts)))[:-1]
-        split = {name: np.split(v, cuts) for name, v in fields.items()}
+        ends = np.cumsum(np.bincount(owner[out], minlength=len(parts))).tolist()
+        starts = [0, *ends[:-1]]
         for i, t in enumerate(tiles):
-            self._tile_basis[t] = {name: split[name][i] for name in self._BASIS_FIELDS}
+            a, b = starts[i], ends[i]
+            self._tile_basis[t] = {name: fields[name][a:b] for name in self._BASIS_FIELDS}
         if not tiles:
             self._empty_basis = fields
 
@@ -544,17 +559,42 @@ class SimWorld:
             out += (coef @ g.reshape(n, -1)).reshape(k, hp, wp)
         return out
 
+    # scatterers per step of _tissue_at: its (nodes x points) arrays stay in the cache
+    _SPLAT_CHUNK = 32768
+
     def _tissue_at(self, pts: dict, phis: np.ndarray, *, exact: bool) -> np.ndarray:
-        """Splat grids ``(K, Hp, Wp)`` of some scatterers at angles ``phis``."""
+        """Splat grids ``(K, Hp, Wp)`` of some scatterers at angles ``phis``.
+
+        In runs of ``_SPLAT_CHUNK`` scatterers, all angles at once: the per-point
+        arithmetic is the same, and the moments are accumulated in the same order
+        (:func:`add_cell_moments`), so the grids are those of one pass over all points.
+        """
+        hp, wp = self._padded
+        k = len(phis)
+        n_pts = pts["gain"].shape[-1]
+        moments = np.zeros((4, k * hp * wp), np.complex64)
+        large = self.scene.coupling * float(np.max(np.abs(phis), initial=0.0)) > 0.3
+        moving = bool(np.any(phis != 0.0))
+        phis32 = phis.astype(np.float32)[:, None]
+        step = self._SPLAT_CHUNK
+        for a in range(0, n_pts, step):
+            sub = {name: v[..., a : a + step] for name, v in pts.items()}
+            cell, fr, fc, vals = self._moved_points(sub, phis32, exact, large, moving)
+            add_cell_moments(moments, cell, fr, fc, vals, hp * wp)
+        return combine_cell_moments(moments, k, (hp, wp))
+
+    def _moved_points(self, pts: dict, phis32, exact: bool, large: bool, moving: bool):
+        """Cells, fractional offsets and complex values ``(K, N)`` of scatterers at the
+        angles ``phis32`` (``(K, 1)`` float32)."""
         dz, dx = self._px
         k2 = 2.0 * self.imaging.k0_per_mm
-        beta = phis.astype(np.float32)[:, None] * pts["gain"][None, :]
+        beta = phis32 * pts["gain"][None, :]
         # the tissue turns by little (|beta| <= coupling * phi_max, 0.1 rad by default):
         # Taylor series, error beta^5/120 and beta^6/720 (libm's sin/cos cost 3x more)
         b2 = beta * beta
         sb = beta * (np.float32(1.0) - b2 * np.float32(1.0 / 6.0))
         cb = b2 * (b2 * np.float32(1.0 / 24.0) - np.float32(0.5))
-        if self.scene.coupling * float(np.max(np.abs(phis), initial=0.0)) > 0.3:
+        if large:
             cb = np.cos(beta) - np.float32(1.0)  # a large turn: the exact functions
             sb = np.sin(beta)
         rho, tang = pts["rho"], pts["tang"]
@@ -565,7 +605,7 @@ class SimWorld:
             vals = pts["base"] * self._beam(pts["qy"] + d_y, pts["qz"] + d_z)
         else:
             vals = pts["b0"] + pts["b1"] * d_y
-        if np.any(phis != 0.0):
+        if moving:
             vals *= _carrier(k2 * d_z)
         # a displaced point may cross into the next cell (by under a pixel): move its cell
         fr = pts["fr"] + d_z * np.float32(1.0 / dz)
@@ -575,7 +615,7 @@ class SimWorld:
         fr -= step_r
         fc -= step_c
         cell = pts["cell"] + (step_r * self._padded[1] + step_c).astype(np.int64)
-        return splat_cells(cell, fr, fc, vals, self._padded)
+        return cell, fr, fc, vals
 
     def _tissue_reference(self, grids, rotation, position, phis, *, exact: bool) -> None:
         """Every scatterer at every angle, bilinear splat of the moved positions."""
