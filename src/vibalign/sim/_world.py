@@ -120,6 +120,7 @@ class SimWorld:
         self._refl = needle_reflectors(scene, self.needle, self.seed)
         self._cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
         self._basis: tuple[tuple, dict] | None = None  # the last box's shear basis
+        self._basis_tiles: set[tuple] = set()  # and its tiles
         self._tile_basis: OrderedDict[tuple, dict[str, np.ndarray]] = OrderedDict()
         self._tiled_pools: dict[int, np.ndarray] = {}
         self._speckle_rms = 1.0
@@ -300,8 +301,6 @@ class SimWorld:
         zz_lo = im.depth_range_mm[0] - (self._mz + 1) * dz
         return x_lo, x_lo + (wp + 1) * dx, zz_lo, zz_lo + (hp + 1) * dz
 
-    # tiles added on each side (lateral, elevation) of a box that has to be built anew
-    _BOX_MARGIN_TILES = (0, 0)
     _BASIS_FIELDS = ("xyz", "xyz32", "amp", "gain", "swing", "rho", "tang")
 
     def _box_basis(self, key: tuple, tiles: list[tuple], groups=None) -> dict[str, np.ndarray]:
@@ -342,6 +341,7 @@ class SimWorld:
         while len(cache) > max(self.tissue.max_tiles, len(tiles)):
             cache.popitem(last=False)
         self._basis = (bkey, basis)
+        self._basis_tiles = set(tiles)
         return basis
 
     def _grouped_parts(self, tiles: list[tuple], k: int, phi_ref: float):
@@ -428,34 +428,44 @@ class SimWorld:
         (a coarse float32 cut on the elevation: most of the box is outside the slab).
 
         ``groups=(k, phi_ref)`` gives the box sorted by the nodes each scatterer needs
-        (see :meth:`_grouped_box`), with its group bounds in ``box["groups"]``."""
+        (see :meth:`_box_basis`)."""
         ext = self.imaging.elevation_extent_mm
         x_lo, x_hi, zz_lo, zz_hi = self._slab_bounds()
         corners = np.array(
             [[x, y, z] for x in (x_lo, x_hi) for y in (-ext, ext) for z in (zz_lo, zz_hi)]
         )
         world_c = corners @ rotation.T + position
-        key, _tiles = self.tissue.box_tiles(world_c.min(axis=0), world_c.max(axis=0))
-        key = self._covering_box(key)
-        box = self._box_basis(key, self.tissue.tiles_of(key), groups)
         y_axis = rotation[:, 1]
+        _key, tiles = self.tissue.box_tiles(world_c.min(axis=0), world_c.max(axis=0))
+        tiles = self._covering_tiles(self._slab_tiles(tiles, y_axis, position))
+        box = self._box_basis(tiles, list(tiles), groups)
         qy = box["xyz32"] @ y_axis.astype(np.float32) - np.float32(position @ y_axis)
         return box, np.flatnonzero(np.abs(qy) <= ext + 0.25)
 
-    def _covering_box(self, key: tuple) -> tuple:
-        """A tile range that holds ``key``'s: the last box's while it does, else ``key``'s
-        grown by ``_BOX_MARGIN_TILES`` laterally and in elevation, so that the next poses
-        of a closed loop (small moves) find their tiles in it.  A pose's scatterers are
-        then the same, in the same order (tiles keep their relative order in a larger
-        range), so the images do not depend on which box held them."""
+    def _slab_tiles(self, tiles: list[tuple], y_axis, position) -> tuple:
+        """The tiles of an axis-aligned box that can hold scatterers near the slab: a
+        turned probe's box is much thicker than its slab, and a tile whose centre lies
+        farther from the image plane than the slab's half-thickness plus the tile's
+        half-diagonal holds none of them (tiles keep their order)."""
+        if not tiles:
+            return ()
+        t = self.scene.tile_mm
+        keys = np.asarray(tiles, np.float64)
+        dist = np.abs(((keys + 0.5) * t - position) @ y_axis)
+        reach = self.imaging.elevation_extent_mm + 0.5 + 0.5 * math.sqrt(3.0) * t
+        near = (dist <= reach).tolist()
+        return tuple(tile for tile, keep in zip(tiles, near, strict=True) if keep)
+
+    def _covering_tiles(self, tiles: tuple) -> tuple:
+        """The last box's tiles while they hold all of ``tiles``, else ``tiles``: the next
+        poses of a closed loop (small moves) mostly find their tiles in the last box.  A
+        pose's scatterers are then the same, in the same order (tiles keep their
+        relative order in a larger set), so the images do not depend on which box held
+        them."""
         got = self._basis
-        if got is not None:
-            (a0, a1), (b0, b1) = got[0][0], key
-            if all(a0[i] <= b0[i] and b1[i] <= a1[i] for i in range(3)):
-                return got[0][0]
-        mx, my = self._BOX_MARGIN_TILES
-        (x0, y0, z0), (x1, y1, z1) = key
-        return ((x0 - mx, y0 - my, z0), (x1 + mx, y1 + my, z1))
+        if got is not None and got[0][0] != tiles and self._basis_tiles.issuperset(tiles):
+            return got[0][0]
+        return tiles
 
     def _slab_scatterers(self, rotation, position):
         """Tissue scatterers near the image slab: probe-frame positions (float64),
