@@ -48,12 +48,23 @@ def check_scheduler(scheduler: str | None) -> str | None:
 
 
 def run_quietly(fn: Callable[..., Any], *args: Any) -> Any:
-    """Call ``fn(*args)`` with one BLAS thread and one FFT worker (see the module notes)."""
+    """Call ``fn(*args)`` with one BLAS thread and one FFT worker (see the module notes).
+
+    A full garbage collection follows each task: a simulated world and its devices
+    refer to each other, so a finished task's world (some 100-300 MB of scatterer
+    tables) waits for the cyclic collector, and a long-lived worker otherwise holds
+    several of them (measured: 3.4 GB per worker after 100 restorations).
+    """
+    import gc
+
     import scipy.fft
     from threadpoolctl import threadpool_limits
 
-    with threadpool_limits(limits=1, user_api="blas"), scipy.fft.set_workers(1):
-        return fn(*args)
+    try:
+        with threadpool_limits(limits=1, user_api="blas"), scipy.fft.set_workers(1):
+            return fn(*args)
+    finally:
+        gc.collect()
 
 
 def map_tasks(
