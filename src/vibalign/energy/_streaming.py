@@ -169,11 +169,7 @@ class StreamingEnergy:
         for a in range(0, flat.size, step):
             b = min(a + step, flat.size)
             diff, tmp = self._diff[: b - a], self._tmp[: b - a]
-            # x_m - x_{m-N} in float64: two plain conversions and an in-place subtraction
-            # (faster than a casting subtract, which buffers; the same numbers)
-            diff[...] = flat[a:b]
-            tmp[...] = old[a:b]
-            diff -= tmp
+            np.subtract(flat[a:b], old[a:b], out=diff, dtype=np.float64)
             old[a:b] = flat[a:b]  # the ring slot takes the new frame
             for i, c, s in coef:
                 if c:
