@@ -359,7 +359,6 @@ def _energy_xp(x: np.ndarray, bins: np.ndarray, xp, *, step: int | None = None) 
     pixels per block if given).  Float64 and wider integers stay float64.  Returns the
     ``(H, W)`` float64 heatmap on the host.
     """
-    t, h, w = x.shape
     with _one_blas_thread() if xp is np else contextlib.nullcontext():
         return _energy_xp_run(x, bins, xp, step)
 
