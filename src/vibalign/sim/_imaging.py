@@ -9,8 +9,10 @@ import numpy as np
 import scipy.fft
 
 __all__ = [
+    "add_cell_moments",
     "barycentric_weights",
     "chebyshev_nodes",
+    "combine_cell_moments",
     "fourier_shift",
     "log_compress",
     "node_groups",
@@ -179,19 +181,31 @@ def splat_cells(cell, fr, fc, values, shape) -> np.ndarray:
     """
     h, w = shape
     k = values.shape[0]
-    cells = h * w
+    moments = np.zeros((4, k * h * w), np.complex64)
+    add_cell_moments(moments, cell, fr, fc, values, h * w)
+    return combine_cell_moments(moments, k, shape)
+
+
+def add_cell_moments(moments, cell, fr, fc, values, cells: int) -> None:
+    """Accumulate the four moments of :func:`splat_cells` of some points into ``moments``.
+
+    ``moments`` is ``(4, K * cells)`` complex64; calling this for consecutive runs of the
+    points adds them in the same order as one call for all (the same sums, bit for bit).
+    """
+    k = values.shape[0]
     idx = (np.arange(k)[:, None] * cells + np.asarray(cell)).ravel()
-
-    def moment(v):
-        out = np.zeros(k * cells, np.complex64)
-        np.add.at(out, idx, v.ravel())  # unbuffered, and faster than bincount (numpy >= 1.25)
-        return out.reshape(k, h, w)
-
     v_r = values * fr
-    m0 = moment(values)
-    m1 = moment(v_r)
-    m2 = moment(values * fc)
-    m3 = moment(v_r * fc)
+    # unbuffered, and faster than bincount (numpy >= 1.25)
+    np.add.at(moments[0], idx, values.ravel())
+    np.add.at(moments[1], idx, v_r.ravel())
+    np.add.at(moments[2], idx, (values * fc).ravel())
+    np.add.at(moments[3], idx, (v_r * fc).ravel())
+
+
+def combine_cell_moments(moments, k: int, shape) -> np.ndarray:
+    """The ``(K, H, W)`` grids of :func:`splat_cells` from its accumulated moments."""
+    h, w = shape
+    m0, m1, m2, m3 = (m.reshape(k, h, w) for m in moments)
     grid = m0 - m1 - m2 + m3
     grid[:, 1:, :] += (m1 - m3)[:, :-1, :]
     grid[:, :, 1:] += (m2 - m3)[:, :, :-1]
@@ -236,11 +250,12 @@ def log_compress(iq, *, reference: float, dynamic_range_db: float) -> np.ndarray
     p = np.multiply(re, re, dtype=np.float32)
     im = iq.imag
     p += np.multiply(im, im, dtype=np.float32)
-    # in place, the same operations in the same order as the expression
-    # (10 log10(max(p, 1e-30)) - 20 log10(ref) + DR) * 255 / DR, clipped to [0, 255]
+    # in place: (10 log10(max(p, 1e-30)) - 20 log10(ref) + DR) * 255 / DR, clipped to
+    # [0, 255]; 10 log10(p) as (10 / ln 10) ln(p): numpy's float32 log is vectorised, its
+    # log10 is not (2.5x slower measured, the same to a few float32 ulps)
     np.maximum(p, np.float32(1e-30), out=p)
-    np.log10(p, out=p)
-    p *= np.float32(10.0)
+    np.log(p, out=p)
+    p *= np.float32(10.0 / math.log(10.0))
     p -= np.float32(20 * math.log10(reference))
     p += np.float32(dynamic_range_db)
     p *= np.float32(255.0 / dynamic_range_db)

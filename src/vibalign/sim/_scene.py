@@ -139,23 +139,36 @@ class Tissue:
             self._tiles.popitem(last=False)
         return out
 
-    def in_box(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-        """All scatterers of the tiles overlapping the world box ``[lo, hi]``."""
+    def box_tiles(self, lo: np.ndarray, hi: np.ndarray) -> tuple[tuple, list[tuple]]:
+        """The tiles overlapping the world box ``[lo, hi]``: a key of the tile range, and
+        the tile keys in the order :meth:`in_box` concatenates them."""
         t = self.scene.tile_mm
         lo = np.asarray(lo, float)
         hi = np.asarray(hi, float)
         lo = np.maximum(lo, [-np.inf, -np.inf, 0.0])
         i0 = np.floor(lo / t).astype(int)
         i1 = np.floor(hi / t).astype(int)
-        key = (tuple(i0), tuple(i1))
+        key = (tuple(int(v) for v in i0), tuple(int(v) for v in i1))
+        return key, self.tiles_of(key)
+
+    @staticmethod
+    def tiles_of(key: tuple) -> list[tuple]:
+        """The tile keys of a tile range ``((ix0, iy0, iz0), (ix1, iy1, iz1))``, in the
+        order :meth:`in_box` concatenates them (a sub-range keeps its relative order)."""
+        (x0, y0, z0), (x1, y1, z1) = key
+        return [
+            (ix, iy, iz)
+            for ix in range(x0, x1 + 1)
+            for iy in range(y0, y1 + 1)
+            for iz in range(max(z0, 0), z1 + 1)
+        ]
+
+    def in_box(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """All scatterers of the tiles overlapping the world box ``[lo, hi]``."""
+        key, tiles = self.box_tiles(lo, hi)
         if self._box is not None and self._box[0] == key:
             return self._box[1]  # nearby poses (a closed loop) cover the same tiles
-        parts = [
-            self.tile((ix, iy, iz))
-            for ix in range(i0[0], i1[0] + 1)
-            for iy in range(i0[1], i1[1] + 1)
-            for iz in range(max(i0[2], 0), i1[2] + 1)
-        ]
+        parts = [self.tile(k) for k in tiles]
         out = np.concatenate(parts) if parts else np.zeros((0, 4), np.float32)
         out.flags.writeable = False
         self._box = (key, out)

@@ -22,19 +22,22 @@ from ._config import (
     split_overrides,
 )
 from ._imaging import (
+    add_cell_moments,
     barycentric_weights,
     chebyshev_nodes,
+    combine_cell_moments,
     fourier_shift,
     log_compress,
     node_groups,
     nodes_needed,
     psf_transfer,
-    splat_cells,
     splat_iq,
 )
 from ._scene import Tissue, make_needle, needle_reflectors, reflector_positions, shear_basis
 
 __all__ = ["SimWorld"]
+
+_NODE_LEVELS = (3, 5)  # node counts below the most a scatterer may get (node_groups)
 
 _WALL_HALF_MM = 0.3  # half width of the needle-wall band used for calibration and CNR
 _BG_BAND_MM = (2.5, 5.0)  # in-plane distance band of the CNR background
@@ -116,7 +119,9 @@ class SimWorld:
         self.needle = make_needle(scene, im)
         self._refl = needle_reflectors(scene, self.needle, self.seed)
         self._cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
-        self._basis: tuple[np.ndarray, dict] | None = None
+        self._basis: tuple[tuple, dict] | None = None  # the last box's shear basis
+        self._basis_tiles: set[tuple] = set()  # and its tiles
+        self._tile_basis: OrderedDict[tuple, dict[str, np.ndarray]] = OrderedDict()
         self._tiled_pools: dict[int, np.ndarray] = {}
         self._speckle_rms = 1.0
         self._needle_gain = 1.0
@@ -296,14 +301,98 @@ class SimWorld:
         zz_lo = im.depth_range_mm[0] - (self._mz + 1) * dz
         return x_lo, x_lo + (wp + 1) * dx, zz_lo, zz_lo + (hp + 1) * dz
 
-    def _box_basis(self, box_pts: np.ndarray) -> dict[str, np.ndarray]:
-        """World-frame shear basis of a box of scatterers (it does not depend on the pose,
-        so it is kept for as long as the poses use the same tiles)."""
+    _BASIS_FIELDS = ("xyz", "xyz32", "amp", "gain", "swing", "rho", "tang")
+
+    def _box_basis(self, key: tuple, tiles: list[tuple], groups=None) -> dict[str, np.ndarray]:
+        """World-frame shear basis of the scatterers of some tiles.
+
+        It does not depend on the pose: it is computed once per tile (for the tiles not
+        seen before, in one batch) and the box's arrays are the tiles' concatenated in
+        the order of :meth:`Tissue.in_box`, so a closed loop whose poses cross tile
+        boundaries pays for the new tiles only.  The box of the last pose is kept.
+
+        ``groups=(k, phi_ref)`` orders the box by the nodes each scatterer needs at ``k``
+        angles up to ``phi_ref`` (:func:`node_groups`; it depends on the scatterer, not
+        on the pose), each group in box order, with the group bounds in
+        ``box["levels"]`` and ``box["level_starts"]``: a pose's selection from it comes
+        out in the order a per-pose sort gave, without sorting per pose.
+        """
+        bkey = (key, groups)
         got = self._basis
-        if got is not None and got[0] is box_pts:
+        if got is not None and got[0] == bkey:
             return got[1]
+        cache = self._tile_basis
+        missing = [t for t in tiles if t not in cache]
+        if missing or not tiles:
+            self._add_tile_basis(missing)
+        for t in tiles:
+            cache.move_to_end(t)
+        if groups is None:
+            parts = {name: [cache[t][name] for t in tiles] for name in self._BASIS_FIELDS}
+        else:
+            levels, parts, sizes = self._grouped_parts(tiles, *groups)
+        basis = {
+            name: np.concatenate(parts[name] or [self._empty_basis[name]])
+            for name in self._BASIS_FIELDS
+        }
+        if groups is not None:
+            basis["levels"] = np.asarray(levels, np.int64)
+            basis["level_starts"] = np.cumsum([0, *sizes])
+        while len(cache) > max(self.tissue.max_tiles, len(tiles)):
+            cache.popitem(last=False)
+        self._basis = (bkey, basis)
+        self._basis_tiles = set(tiles)
+        return basis
+
+    def _grouped_parts(self, tiles: list[tuple], k: int, phi_ref: float):
+        """Each tile's arrays split by node group (computed once per tile and grouping),
+        listed group by group, tile by tile: the levels, the parts and each group's size."""
+        k2 = 2.0 * self.imaging.k0_per_mm
+        levels = sorted({n for n in _NODE_LEVELS if n < k} | {k})
+        gkey = (k, phi_ref)
+        cache = self._tile_basis
+        todo = [t for t in tiles if cache[t].get("_groups", (None,))[0] != gkey]
+        if todo:  # in one batch: sort by (tile, group), stably, then slice per tile
+            n_lev = len(levels)
+            sizes_t = [len(cache[t]["amp"]) for t in todo]
+            swing = np.concatenate([cache[t]["swing"] for t in todo])
+            need = node_groups(swing * (k2 * phi_ref), k, levels=_NODE_LEVELS)
+            level_of = np.searchsorted(np.asarray(levels), need)
+            owner = np.repeat(np.arange(len(todo)), sizes_t)
+            key = (owner * n_lev + level_of).astype(np.int32)
+            perm = np.argsort(key, kind="stable")
+            bounds = np.concatenate([[0], np.cumsum(np.bincount(key, minlength=len(todo) * n_lev))])
+            bounds = bounds.tolist()
+            fields = {
+                name: np.concatenate([cache[t][name] for t in todo])[perm]
+                for name in self._BASIS_FIELDS
+            }
+            for i, t in enumerate(todo):
+                cuts = bounds[i * n_lev : (i + 1) * n_lev + 1]
+                cache[t]["_groups"] = (
+                    gkey,
+                    {
+                        name: [v[cuts[j] : cuts[j + 1]] for j in range(n_lev)]
+                        for name, v in fields.items()
+                    },
+                )
+        parts = {
+            name: [cache[t]["_groups"][1][name][j] for j in range(len(levels)) for t in tiles]
+            for name in self._BASIS_FIELDS
+        }
+        sizes = [
+            sum(len(cache[t]["_groups"][1]["amp"][j]) for t in tiles) for j in range(len(levels))
+        ]
+        return levels, parts, sizes
+
+    def _add_tile_basis(self, tiles: list[tuple]) -> None:
+        """Compute the shear basis of these tiles' scatterers in one batch."""
         sc = self.scene
-        pts = box_pts[box_pts[:, 3] != 0]
+        parts = [self.tissue.tile(t) for t in tiles] or [np.zeros((0, 4), np.float32)]
+        owner = np.repeat(np.arange(len(parts)), [len(p) for p in parts])
+        pts = np.concatenate(parts)
+        live = pts[:, 3] != 0
+        pts, owner = pts[live], owner[live]
         xyz = pts[:, :3].astype(np.float64)
         gain, rho, tang = shear_basis(
             xyz,
@@ -316,7 +405,7 @@ class SimWorld:
         # no scatterers inside the steel shaft
         s_ax = (xyz - self.needle.tip) @ self.needle.direction
         out = ~((np.sum(rho**2, axis=1) < self.needle.radius**2) & (s_ax <= 0))
-        basis = {
+        fields = {
             "xyz": xyz[out],
             "xyz32": np.ascontiguousarray(pts[out, :3]),
             "amp": pts[out, 3],
@@ -326,22 +415,57 @@ class SimWorld:
             "rho": rho[out].astype(np.float32),
             "tang": tang[out].astype(np.float32),
         }
-        self._basis = (box_pts, basis)
-        return basis
+        ends = np.cumsum(np.bincount(owner[out], minlength=len(parts))).tolist()
+        starts = [0, *ends[:-1]]
+        for i, t in enumerate(tiles):
+            a, b = starts[i], ends[i]
+            self._tile_basis[t] = {name: fields[name][a:b] for name in self._BASIS_FIELDS}
+        if not tiles:
+            self._empty_basis = fields
 
-    def _slab_candidates(self, rotation, position) -> tuple[dict, np.ndarray]:
+    def _slab_candidates(self, rotation, position, *, groups=None) -> tuple[dict, np.ndarray]:
         """The box's shear basis and the indices of its scatterers near the slab
-        (a coarse float32 cut on the elevation: most of the box is outside the slab)."""
+        (a coarse float32 cut on the elevation: most of the box is outside the slab).
+
+        ``groups=(k, phi_ref)`` gives the box sorted by the nodes each scatterer needs
+        (see :meth:`_box_basis`)."""
         ext = self.imaging.elevation_extent_mm
         x_lo, x_hi, zz_lo, zz_hi = self._slab_bounds()
         corners = np.array(
             [[x, y, z] for x in (x_lo, x_hi) for y in (-ext, ext) for z in (zz_lo, zz_hi)]
         )
         world_c = corners @ rotation.T + position
-        box = self._box_basis(self.tissue.in_box(world_c.min(axis=0), world_c.max(axis=0)))
         y_axis = rotation[:, 1]
+        _key, tiles = self.tissue.box_tiles(world_c.min(axis=0), world_c.max(axis=0))
+        tiles = self._covering_tiles(self._slab_tiles(tiles, y_axis, position))
+        box = self._box_basis(tiles, list(tiles), groups)
         qy = box["xyz32"] @ y_axis.astype(np.float32) - np.float32(position @ y_axis)
         return box, np.flatnonzero(np.abs(qy) <= ext + 0.25)
+
+    def _slab_tiles(self, tiles: list[tuple], y_axis, position) -> tuple:
+        """The tiles of an axis-aligned box that can hold scatterers near the slab: a
+        turned probe's box is much thicker than its slab, and a tile whose centre lies
+        farther from the image plane than the slab's half-thickness plus the tile's
+        half-diagonal holds none of them (tiles keep their order)."""
+        if not tiles:
+            return ()
+        t = self.scene.tile_mm
+        keys = np.asarray(tiles, np.float64)
+        dist = np.abs(((keys + 0.5) * t - position) @ y_axis)
+        reach = self.imaging.elevation_extent_mm + 0.5 + 0.5 * math.sqrt(3.0) * t
+        near = (dist <= reach).tolist()
+        return tuple(tile for tile, keep in zip(tiles, near, strict=True) if keep)
+
+    def _covering_tiles(self, tiles: tuple) -> tuple:
+        """The last box's tiles while they hold all of ``tiles``, else ``tiles``: the next
+        poses of a closed loop (small moves) mostly find their tiles in the last box.  A
+        pose's scatterers are then the same, in the same order (tiles keep their
+        relative order in a larger set), so the images do not depend on which box held
+        them."""
+        got = self._basis
+        if got is not None and got[0][0] != tiles and self._basis_tiles.issuperset(tiles):
+            return got[0][0]
+        return tiles
 
     def _slab_scatterers(self, rotation, position):
         """Tissue scatterers near the image slab: probe-frame positions (float64),
@@ -374,7 +498,12 @@ class SimWorld:
         hp, wp = self._padded
         ext = self.imaging.elevation_extent_mm
         k2 = 2.0 * self.imaging.k0_per_mm
-        box, sel = self._slab_candidates(rotation, position)
+        k = len(phis)
+        phi_ref = float(np.max(np.abs(phis))) if k else 0.0
+        grouped = not (phi_ref == 0.0 or k <= 3)
+        box, sel = self._slab_candidates(
+            rotation, position, groups=(k, phi_ref) if grouped else None
+        )
         # a pure translation (the translation axis of a closed loop) needs no rotation
         turned = not np.array_equal(rotation, np.eye(3))
         q = box["xyz"][sel] - position
@@ -390,27 +519,22 @@ class SimWorld:
             & (cols >= 1)
             & (cols < wp - 2)
         )
-        k = len(phis)
-        phi_ref = float(np.max(np.abs(phis))) if k else 0.0
-        if phi_ref == 0.0 or k <= 3:
-            order = np.flatnonzero(ok)
-            need = np.full(order.size, k, np.int64)
-        else:
-            need_all = node_groups(box["swing"][sel] * (k2 * phi_ref), k)
-            parts = [np.flatnonzero(ok & (need_all == n)) for n in np.unique(need_all)]
-            order = np.concatenate(parts)
-            need = need_all[order]
+        order = np.flatnonzero(ok)
         idx = sel[order]
         q, rows, cols = q[order], rows[order], cols[order]
+        if grouped:  # the box is sorted by group: each group is a run of idx
+            b = np.searchsorted(idx, box["level_starts"]).tolist()
+            levels = box["levels"].tolist()
+            groups = [(n, b[i], b[i + 1]) for i, n in enumerate(levels) if b[i + 1] > b[i]]
+        else:
+            groups = [(k, 0, idx.size)] if idx.size else []
         r0 = np.floor(rows)
         c0 = np.floor(cols)
         rot32 = rotation.astype(np.float32)
         w0, wy = self._beam.with_slope(q[:, 1], q[:, 2])
         base = box["amp"][idx] * _carrier(k2 * q[:, 2])
-        ns, starts = np.unique(need, return_index=True)
-        stops = np.append(starts[1:], need.size)
         return {
-            "groups": [(int(n), int(a), int(b)) for n, a, b in zip(ns, starts, stops, strict=True)],
+            "groups": groups,
             "qy": q[:, 1].astype(np.float32),
             "qz": q[:, 2].astype(np.float32),
             "gain": box["gain"][idx],
@@ -445,17 +569,42 @@ class SimWorld:
             out += (coef @ g.reshape(n, -1)).reshape(k, hp, wp)
         return out
 
+    # scatterers per step of _tissue_at: its (nodes x points) arrays stay in the cache
+    _SPLAT_CHUNK = 32768
+
     def _tissue_at(self, pts: dict, phis: np.ndarray, *, exact: bool) -> np.ndarray:
-        """Splat grids ``(K, Hp, Wp)`` of some scatterers at angles ``phis``."""
+        """Splat grids ``(K, Hp, Wp)`` of some scatterers at angles ``phis``.
+
+        In runs of ``_SPLAT_CHUNK`` scatterers, all angles at once: the per-point
+        arithmetic is the same, and the moments are accumulated in the same order
+        (:func:`add_cell_moments`), so the grids are those of one pass over all points.
+        """
+        hp, wp = self._padded
+        k = len(phis)
+        n_pts = pts["gain"].shape[-1]
+        moments = np.zeros((4, k * hp * wp), np.complex64)
+        large = self.scene.coupling * float(np.max(np.abs(phis), initial=0.0)) > 0.3
+        moving = bool(np.any(phis != 0.0))
+        phis32 = phis.astype(np.float32)[:, None]
+        step = self._SPLAT_CHUNK
+        for a in range(0, n_pts, step):
+            sub = {name: v[..., a : a + step] for name, v in pts.items()}
+            cell, fr, fc, vals = self._moved_points(sub, phis32, exact, large, moving)
+            add_cell_moments(moments, cell, fr, fc, vals, hp * wp)
+        return combine_cell_moments(moments, k, (hp, wp))
+
+    def _moved_points(self, pts: dict, phis32, exact: bool, large: bool, moving: bool):
+        """Cells, fractional offsets and complex values ``(K, N)`` of scatterers at the
+        angles ``phis32`` (``(K, 1)`` float32)."""
         dz, dx = self._px
         k2 = 2.0 * self.imaging.k0_per_mm
-        beta = phis.astype(np.float32)[:, None] * pts["gain"][None, :]
+        beta = phis32 * pts["gain"][None, :]
         # the tissue turns by little (|beta| <= coupling * phi_max, 0.1 rad by default):
         # Taylor series, error beta^5/120 and beta^6/720 (libm's sin/cos cost 3x more)
         b2 = beta * beta
         sb = beta * (np.float32(1.0) - b2 * np.float32(1.0 / 6.0))
         cb = b2 * (b2 * np.float32(1.0 / 24.0) - np.float32(0.5))
-        if self.scene.coupling * float(np.max(np.abs(phis), initial=0.0)) > 0.3:
+        if large:
             cb = np.cos(beta) - np.float32(1.0)  # a large turn: the exact functions
             sb = np.sin(beta)
         rho, tang = pts["rho"], pts["tang"]
@@ -466,7 +615,7 @@ class SimWorld:
             vals = pts["base"] * self._beam(pts["qy"] + d_y, pts["qz"] + d_z)
         else:
             vals = pts["b0"] + pts["b1"] * d_y
-        if np.any(phis != 0.0):
+        if moving:
             vals *= _carrier(k2 * d_z)
         # a displaced point may cross into the next cell (by under a pixel): move its cell
         fr = pts["fr"] + d_z * np.float32(1.0 / dz)
@@ -476,7 +625,7 @@ class SimWorld:
         fr -= step_r
         fc -= step_c
         cell = pts["cell"] + (step_r * self._padded[1] + step_c).astype(np.int64)
-        return splat_cells(cell, fr, fc, vals, self._padded)
+        return cell, fr, fc, vals
 
     def _tissue_reference(self, grids, rotation, position, phis, *, exact: bool) -> None:
         """Every scatterer at every angle, bilinear splat of the moved positions."""
@@ -783,26 +932,36 @@ class SimWorld:
             yield tiled[pick[i], r0 : r0 + h, c0 : c0 + w]
 
     def _to_grey(self, iq: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """8-bit frames: electronic noise, log compression, frame-grabber noise, rounding.
+
+        Frame by frame, so that each step's arrays stay in the cache (the same
+        element-wise operations in the same order as on the whole stack)."""
         im = self.imaging
         elec, grab = self._noise_pools()
         n = iq.shape[0]
         sig = np.float32(self._speckle_rms * 10 ** (im.noise_db / 20.0))
-        noisy = np.empty(iq.shape, np.complex64)
-        for i, field in enumerate(self._noise_windows(elec, n, rng)):
-            np.multiply(field, sig, out=noisy[i])
-            noisy[i] += iq[i]
         ref = self._speckle_rms * 10 ** (im.gain_db / 20.0)
-        g = log_compress(noisy, reference=ref, dynamic_range_db=im.dynamic_range_db)
-        del noisy
-        if im.grabber_noise:
-            gn = np.float32(im.grabber_noise)
-            tmp = np.empty(g.shape[1:], np.float32)
-            for i, field in enumerate(self._noise_windows(grab, n, rng)):
-                np.multiply(field, gn, out=tmp)
-                g[i] += tmp
-        np.rint(g, out=g)
-        np.clip(g, 0, 255, out=g)
-        return g.astype(np.uint8)
+        # the electronic noise's shifts are drawn before the grabber's (the generators
+        # draw all their shifts at their first frame)
+        elec_fields = self._noise_windows(elec, n, rng)
+        noisy = np.empty(iq.shape[1:], np.complex64)
+        np.multiply(next(elec_fields), sig, out=noisy)
+        grab_fields = self._noise_windows(grab, n, rng) if im.grabber_noise else None
+        gn = np.float32(im.grabber_noise)
+        tmp = np.empty(iq.shape[1:], np.float32)
+        out = np.empty(iq.shape, np.uint8)
+        for i in range(n):
+            if i:
+                np.multiply(next(elec_fields), sig, out=noisy)
+            noisy += iq[i]
+            g = log_compress(noisy, reference=ref, dynamic_range_db=im.dynamic_range_db)
+            if grab_fields is not None:
+                np.multiply(next(grab_fields), gn, out=tmp)
+                g += tmp
+            np.rint(g, out=g)
+            np.clip(g, 0, 255, out=g)
+            out[i] = g
+        return out
 
     # ------------------------------------------------------------------ ground truth
     def needle_mask(self) -> np.ndarray:
