@@ -55,10 +55,17 @@ class SafetyLimits(Settings):
     max_travel_deg: _Positive = 20.0
 
     def max_step(self, axis: Axis | str) -> float:
-        return self.max_step_mm if Axis(axis) is Axis.TRANSLATION else self.max_step_deg
+        return self.max_step_mm if _one_axis(axis) is Axis.TRANSLATION else self.max_step_deg
 
     def max_travel(self, axis: Axis | str) -> float:
-        return self.max_travel_mm if Axis(axis) is Axis.TRANSLATION else self.max_travel_deg
+        return self.max_travel_mm if _one_axis(axis) is Axis.TRANSLATION else self.max_travel_deg
+
+
+def _one_axis(axis: Axis | str) -> Axis:
+    axis = Axis(axis)
+    if axis is Axis.BOTH:  # never pick one unit's limit for a two-axis move by accident
+        raise ValueError("axis 'both' has one limit per axis: ask for translation or rotation")
+    return axis
 
 
 def clip_move(

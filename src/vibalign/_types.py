@@ -31,15 +31,22 @@ class Axis(str, enum.Enum):
 
     TRANSLATION = "translation"  # mm along the probe's elevation axis (y)
     ROTATION = "rotation"  # deg about the probe's vertical axis (z)
+    BOTH = "both"  # translation and rotation together (the combined restoration)
 
     @property
     def unit(self) -> str:
-        return "mm" if self is Axis.TRANSLATION else "deg"
+        return {"translation": "mm", "rotation": "deg"}.get(self.value, "mm, deg")
 
     @property
     def truth_key(self) -> str:
-        """The simulator ground-truth key of the offset along this axis."""
-        return "offset_mm" if self is Axis.TRANSLATION else "rotation_deg"
+        """The simulator ground-truth key of the offset along this axis (``both``: the
+        translation's; its rotation is ``Axis.ROTATION.truth_key``)."""
+        return "rotation_deg" if self is Axis.ROTATION else "offset_mm"
+
+    @property
+    def single(self) -> tuple[Axis, ...]:
+        """The one-axis components: ``(self,)``, or translation and rotation for BOTH."""
+        return (Axis.TRANSLATION, Axis.ROTATION) if self is Axis.BOTH else (self,)
 
 
 class Status(str, enum.Enum):
@@ -106,13 +113,22 @@ class ProbeMove:
     def along(cls, axis: Axis | str, amount: float) -> ProbeMove:
         """A move of ``amount`` (mm or deg) along one restoration axis."""
         axis = Axis(axis)
+        if axis is Axis.BOTH:
+            raise ValueError("ProbeMove.along: give one axis (use ProbeMove.combined for both)")
         if axis is Axis.TRANSLATION:
             return cls(translation_mm=(0.0, float(amount), 0.0))
         return cls(rotation_deg=(0.0, 0.0, float(amount)))
 
+    @classmethod
+    def combined(cls, mm: float, deg: float) -> ProbeMove:
+        """``mm`` along the elevation axis and ``deg`` about the vertical axis at once."""
+        return cls(translation_mm=(0.0, float(mm), 0.0), rotation_deg=(0.0, 0.0, float(deg)))
+
     def amount(self, axis: Axis | str) -> float:
         """The component of this move along one restoration axis."""
         axis = Axis(axis)
+        if axis is Axis.BOTH:
+            raise ValueError("ProbeMove.amount: give one axis, translation or rotation")
         return self.translation_mm[1] if axis is Axis.TRANSLATION else self.rotation_deg[2]
 
     @property

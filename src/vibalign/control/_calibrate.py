@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -161,6 +162,9 @@ def calibrate(
     robot, source, vibrator : ProbeRobot, FrameSource, Vibrator
         The probe should start near the needle plane.
     axis : Axis
+        ``"both"``: the translation sweep, whose width, floor fraction, repeatability,
+        ``e_max`` and ``threshold`` the combined model uses (its rotation follows from the
+        shaft's lever arm, seen in the heatmap), into an axis-"both" configuration.
     offsets : sequence of float or None
         Offsets from the current pose to visit (mm or deg); default a 9-point sweep
         (+-3 mm or +-12.5 deg).
@@ -180,6 +184,17 @@ def calibrate(
     result : CalibrationResult
     """
     axis = Axis(axis)
+    if axis is Axis.BOTH:
+        return _calibrate_both(
+            robot,
+            source,
+            vibrator,
+            offsets=offsets,
+            repeats=repeats,
+            config=config,
+            sleep=sleep,
+            return_to_start=return_to_start,
+        )
     base = config if config is not None else RestoreConfig(axis=axis)
     if base.axis is not axis:
         base = base.replace(axis=axis)
@@ -248,3 +263,28 @@ def calibrate(
         floor_fraction=gains["floor_fraction"],
     )
     return CalibrationResult(config=result_cfg, offsets=x, energies=e, repeat_energies=rep, fit=fit)
+
+
+def _calibrate_both(robot, source, vibrator, *, config, **kwargs) -> CalibrationResult:
+    """``calibrate(axis="both")``: the translation sweep, its results in a "both" config.
+
+    The combined model (:mod:`vibalign.control._combined`) needs the attenuation width
+    in mm, the floor fraction and the repeatability; the translation sweep measures all
+    three.  The rotation needs no sweep of its own: the model's rotation width is the
+    translation width over the lever arm of the imaged shaft.
+    """
+    base = config if config is not None else RestoreConfig(axis=Axis.BOTH)
+    if base.axis is not Axis.BOTH:
+        base = base.replace(axis=Axis.BOTH)
+    one = base.replace(axis=Axis.TRANSLATION, min_step=None, flank=None, peak_tolerance=None)
+    cal = calibrate(robot, source, vibrator, axis=Axis.TRANSLATION, config=one, **kwargs)
+    c = cal.config
+    both = base.replace(
+        e_max=c.e_max,
+        threshold=c.threshold,
+        width=c.width,
+        flank=c.width,
+        repeat_cv=c.repeat_cv,
+        floor_fraction=c.floor_fraction,
+    )
+    return dataclasses.replace(cal, config=both)

@@ -36,6 +36,16 @@ _AXIS_DEFAULTS: dict[Axis, dict[str, float]] = {
         "flank": 10.0,
         "peak_tolerance": 0.5,
     },
+    # axis "both": the one-unit fields are the translation's (mm); the rotation has its
+    # own named fields (rotation_probe_step, rotation_flank, rotation_tolerance)
+    Axis.BOTH: {
+        "probe_step": 1.5,
+        "kp": 4.0,
+        "min_step": 0.05,
+        "max_step": 2.0,
+        "flank": 1.5,
+        "peak_tolerance": 0.3,
+    },
 }
 
 _Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -72,7 +82,8 @@ class RestoreConfig(Settings):
     Parameters
     ----------
     axis : Axis
-        The degree of freedom to restore.
+        The degree of freedom to restore: ``"translation"``, ``"rotation"`` or
+        ``"both"`` (an unknown combined offset, both moved; docs/algorithm.md).
     strategy : {"flank", "model", "paper", "refine"}
         ``"flank"`` (default): the paper's two phases until the peak is bracketed, then
         probe both flanks of the peak and fit the model over the peak's basin.
@@ -180,6 +191,26 @@ class RestoreConfig(Settings):
         Budget of windows (including the final check) for strategy "model"; when it
         is spent the probe goes to the estimate and the run ends with status
         ``"budget"``.
+    rotation_probe_step : float
+        Axis "both": the rotation step (deg) of the opening design (``probe_step`` is
+        its translation step, mm).
+    rotation_flank : float
+        Axis "both": distance (deg) of the rotation probes from the estimate (``flank``
+        is the translation's, mm).
+    min_step_deg : float
+        Axis "both": a rotation smaller than this (deg) is not worth a move (``min_step``
+        is the translation's, mm).
+    rotation_tolerance : float
+        Axis "both": the run converges when the half-width of the rotation's interval
+        is below this (deg) and the translation's below ``peak_tolerance`` (mm).
+    combined_positions : int
+        Axis "both": budget of windows, the final check included; when it is spent the
+        probe goes to the estimate and the run ends with status ``"budget"``.
+    pixel_mm : float or None
+        Axis "both": lateral pixel size (mm) of the image, to place the imaged shaft
+        (from :func:`~vibalign.energy.locate_needle`) along the probe's array; the
+        simulator fills it in.  ``None``: the shaft is unknown and the model takes the
+        image's full width.
     limits : SafetyLimits
     """
 
@@ -226,6 +257,12 @@ class RestoreConfig(Settings):
     )
     grow: Annotated[float, Field(ge=1, allow_inf_nan=False)] = 1.5
     max_positions: Annotated[int, Field(ge=4)] = 9
+    rotation_probe_step: _Positive = 5.0
+    rotation_flank: _Positive = 5.0
+    min_step_deg: _Positive = 0.2
+    rotation_tolerance: _Positive = 1.0
+    combined_positions: Annotated[int, Field(ge=7)] = 14
+    pixel_mm: _Positive | None = None
     limits: Annotated[SafetyLimits, Field(strict=False)] = Field(default_factory=SafetyLimits)
 
     @model_validator(mode="before")
@@ -237,7 +274,7 @@ class RestoreConfig(Settings):
             axis = Axis(data.get("axis", Axis.TRANSLATION))
         except ValueError:
             raise ConfigError(
-                f"axis: expected 'translation' or 'rotation', got {data.get('axis')!r}"
+                f"axis: expected 'translation', 'rotation' or 'both', got {data.get('axis')!r}"
             ) from None
         defaults = _AXIS_DEFAULTS[axis]
         return {**data, **{k: v for k, v in defaults.items() if data.get(k) is None}}
@@ -254,15 +291,21 @@ class RestoreConfig(Settings):
     def _within_limits(self) -> RestoreConfig:
         if self.min_step > self.max_step:
             raise ConfigError(f"min_step: {self.min_step} is larger than max_step {self.max_step}")
-        cap = self.limits.max_step(self.axis)
+        first = self.axis.single[0]  # axis "both": the one-unit fields are the translation's
+        cap, unit = self.limits.max_step(first), first.unit
         if self.max_step > cap:
             raise ConfigError(
-                f"max_step: {self.max_step} {self.axis.unit} exceeds the safety limit {cap}; "
+                f"max_step: {self.max_step} {unit} exceeds the safety limit {cap}; "
                 "lower max_step or raise limits"
             )
         if self.probe_step > cap:
             raise ConfigError(
-                f"probe_step: {self.probe_step} {self.axis.unit} exceeds the safety limit {cap}"
+                f"probe_step: {self.probe_step} {unit} exceeds the safety limit {cap}"
+            )
+        if self.axis is Axis.BOTH and self.rotation_probe_step > self.limits.max_step_deg:
+            raise ConfigError(
+                f"rotation_probe_step: {self.rotation_probe_step} deg exceeds the safety limit "
+                f"{self.limits.max_step_deg}"
             )
         return self
 

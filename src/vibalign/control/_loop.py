@@ -35,6 +35,12 @@ from ..energy import (
     validate_band,
 )
 from ..session import Acquisition, Session
+from ._combined import (
+    CombinedObservation,
+    combined_step,
+    initial_combined_state,
+    shaft_extent,
+)
 from ._config import RestoreConfig, clip_move
 from ._controller import Observation, initial_state, step
 
@@ -47,7 +53,10 @@ _Outcome = tuple[Status, str, bool]
 def axis_position(pose: Pose, start: Pose, axis: Axis | str) -> float:
     """Displacement of ``pose`` from ``start`` along the restoration axis (mm or deg)."""
     rel = pose.relative_to(start)
-    return float(rel[1] if Axis(axis) is Axis.TRANSLATION else rel[5])
+    axis = Axis(axis)
+    if axis is Axis.BOTH:
+        raise InputError("axis_position: give one axis, translation or rotation")
+    return float(rel[1] if axis is Axis.TRANSLATION else rel[5])
 
 
 def measure_settings(config: RestoreConfig) -> MeasureSettings:
@@ -201,6 +210,92 @@ class _Controlled:
                 Status.TRAVEL_LIMIT,
                 f"the controller asked to go beyond the travel limit "
                 f"({cfg.limits.max_travel(axis):g} {axis.unit}); stopped",
+                True,
+            )
+        return None
+
+
+class _CombinedControlled(_Controlled):
+    """The combined restoration's plan (axis "both"): both axes measured, decided by the
+    pure :func:`~vibalign.control._combined.combined_step`, each clipped by its own
+    limits, moved at once.
+
+    Each record holds the translation in ``position`` (and ``command_*``, ``move_made``)
+    and both axes in ``extra``: ``position_deg``, ``shaft_mm`` (what the controller saw of
+    the shaft), ``move_requested``, ``move_sent``, ``move_made_both`` (``[mm, deg]``).
+    """
+
+    def __init__(self, config: RestoreConfig, robot, clock) -> None:
+        super().__init__(config, robot, clock)
+        self.state = initial_combined_state(config)
+
+    @property
+    def phase(self) -> str:
+        return self.state.phase
+
+    def position(self, pose: Pose) -> float:
+        return axis_position(pose, self.start_pose, Axis.TRANSLATION)
+
+    def decide(self, acq: Acquisition, m: Measurement, batch) -> _Outcome | None:
+        if self.pending is not None:
+            self.command = None
+            return self.pending
+        cfg, lim = self.config, self.config.limits
+        deg = axis_position(acq.pose, self.start_pose, Axis.ROTATION)
+        spread = split_window_spread(
+            batch.frames, fs=batch.fs, band=cfg.band, roi=cfg.roi, trim=cfg.trim
+        )
+        found = shaft_extent(m.heatmap, pixel_mm=cfg.pixel_mm)
+        shaft = None if found is None else [found[0], found[1]]
+        elapsed = float(self.clock() - self.t0)
+        acq.extra.update(spread=spread, elapsed_s=elapsed, position_deg=deg, shaft_mm=shaft)
+        self.state, command = combined_step(
+            self.state,
+            CombinedObservation(
+                energy=m.energy,
+                position_mm=acq.position,
+                position_deg=deg,
+                noise_floor=m.noise_floor,
+                spread=spread,
+                elapsed_s=elapsed,
+                shaft_mm=None if shaft is None else (shaft[0], shaft[1]),
+            ),
+        )
+        self.command = command
+        acq.note = command.note
+        acq.command_requested = float(command.move_mm)
+        acq.extra["move_requested"] = [float(command.move_mm), float(command.move_deg)]
+        halt = Status(command.status) if command.done and command.status else None
+        if halt in _HALTS:
+            return halt, _HALTS[halt](cfg, m.energy, m.noise_floor), True
+        sent_mm, clip_mm = clip_move(command.move_mm, acq.position, axis="translation", limits=lim)
+        sent_deg, clip_deg = clip_move(command.move_deg, deg, axis="rotation", limits=lim)
+        acq.command_sent, acq.clipped = sent_mm, clip_mm or clip_deg
+        acq.extra["move_sent"] = [sent_mm, sent_deg]
+        made_mm = made_deg = 0.0
+        if sent_mm != 0.0 or sent_deg != 0.0:
+            made = self.robot.move(ProbeMove.combined(sent_mm, sent_deg))
+            made_mm, made_deg = float(made.amount("translation")), float(made.amount("rotation"))
+        acq.move_made = made_mm
+        acq.extra["move_made_both"] = [made_mm, made_deg]
+        if command.done:
+            status = Status(command.status or Status.CONVERGED)
+            outcome = (
+                status,
+                f"{status} after {acq.index + 1} positions at "
+                f"{acq.position + made_mm:+.3f} mm, {deg + made_deg:+.3f} deg from the start",
+                False,
+            )
+            if made_mm != 0.0 or made_deg != 0.0:
+                self.pending = outcome
+                return None
+            return outcome
+        asked = not command.is_zero
+        if asked and sent_mm == 0.0 and sent_deg == 0.0 and (clip_mm or clip_deg):
+            return (
+                Status.TRAVEL_LIMIT,
+                f"the controller asked to go beyond the travel limits ({lim.max_travel_mm:g} mm, "
+                f"{lim.max_travel_deg:g} deg); stopped",
                 True,
             )
         return None
@@ -395,7 +490,11 @@ def restore(
     meta: dict[str, Any] | None = None,
     keep_frames: bool = True,
 ) -> Session:
-    """Restore the needle plane along one axis using only the vibration energy.
+    """Restore the needle plane along one axis, or both, using only the vibration energy.
+
+    ``config.axis = "both"`` restores an unknown combined translation and rotation
+    (:mod:`vibalign.control._combined`; needs ``config.width`` and ``config.pixel_mm``),
+    each axis bounded by its own step and travel limits.
 
     Parameters
     ----------
@@ -450,6 +549,11 @@ def restore(
     if not isinstance(config, RestoreConfig):
         raise InputError("restore: config must be a RestoreConfig (see RestoreConfig.from_toml)")
     axis = config.axis
+    if axis is Axis.BOTH and config.pixel_mm is None:
+        raise InputError(
+            "axis 'both' needs the image's lateral pixel size: set pixel_mm (mm per column; "
+            "--pixel-mm on the command line)"
+        )
     if truth is None:
         truth = getattr(source, "truth", None) or getattr(robot, "truth", None)
         truth = truth if callable(truth) else None
@@ -465,7 +569,7 @@ def restore(
     return _drive(
         source,
         measure_settings(config),
-        _Controlled(config, robot, clock),
+        (_CombinedControlled if axis is Axis.BOTH else _Controlled)(config, robot, clock),
         robot=robot,
         vibrator=vibrator,
         readback=vibrator,

@@ -15,8 +15,10 @@ import numpy as np
 
 from .._errors import InputError
 from .._json import json_safe
+from .._types import Axis
 from ..energy import MeasureSettings, measure
 from ..session import open_session
+from ._combined import CombinedObservation, combined_step, initial_combined_state
 from ._config import RestoreConfig
 from ._controller import Observation, initial_state, step
 
@@ -202,6 +204,9 @@ def replay_session(path: str | os.PathLike, *, config=None) -> ReplayReport:
     report.config_override = config is not None
     # energies fed to the controller: recomputed where possible, else the recorded ones
     energies = np.where(np.isnan(rep_e), rec_e, rep_e)
+    if cfg.axis is Axis.BOTH:
+        _replay_combined(report, cfg, energies, positions, states, records)
+        return report
     state = initial_state(cfg)
     done = False
     segment = 0
@@ -232,6 +237,57 @@ def replay_session(path: str | os.PathLike, *, config=None) -> ReplayReport:
         done = bool(command.done)
     report.decisions_match = not report.decision_differences
     return report
+
+
+def _replay_combined(report: ReplayReport, cfg, energies, positions, states, records) -> None:
+    """Axis "both": rerun :func:`combined_step` on the recorded windows (both
+    coordinates, the shaft seen, floor, spread, elapsed time) and compare both
+    components of every requested move."""
+
+    def num(v):
+        return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+
+    state = initial_combined_state(cfg)
+    done = False
+    for i, rec in enumerate(records):
+        ex = rec.extra or {}
+        if done:
+            report.notes.append(f"acquisition {i}: final check after the run ended, no decision")
+            continue
+        if "position_deg" not in ex:
+            report.notes.append(f"acquisition {i}: no rotation coordinate recorded, no decision")
+            continue
+        shaft = ex.get("shaft_mm")
+        phase = state.phase
+        state, command = combined_step(
+            state,
+            CombinedObservation(
+                energy=float(energies[i]),
+                position_mm=float(positions[i]),
+                position_deg=float(ex["position_deg"]),
+                noise_floor=num(rec.noise_floor),
+                spread=num(ex.get("spread")),
+                elapsed_s=num(ex.get("elapsed_s")),
+                shaft_mm=None if shaft is None else (float(shaft[0]), float(shaft[1])),
+            ),
+        )
+        recorded = [float(v) for v in ex.get("move_requested", (np.nan, np.nan))]
+        d = {
+            "index": i,
+            "state_recorded": states[i],
+            "state_replayed": phase,
+            "move_recorded": recorded,
+            "move_replayed": [float(command.move_mm), float(command.move_deg)],
+            "done": bool(command.done),
+            "status": command.status,
+        }
+        report.decisions.append(d)
+        if d["move_recorded"] != d["move_replayed"] or (
+            states[i] and d["state_recorded"] != d["state_replayed"]
+        ):
+            report.decision_differences.append(d)
+        done = bool(command.done)
+    report.decisions_match = not report.decision_differences
 
 
 def _observation(energy, position, extra) -> Observation:

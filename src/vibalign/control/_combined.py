@@ -1,0 +1,670 @@
+"""The combined restoration (axis "both"): an unknown translation and rotation at once.
+
+The two-dimensional attenuation model
+-------------------------------------
+A window's energy is the floor plus the vibration of the imaged shaft, each point of it
+attenuated by the elevation beam according to its distance from the image plane.  With
+the probe turned by ``theta`` about its vertical axis through the pivot (the probe's
+centre line) and the pivot ``d`` off the needle plane, the shaft point at lateral ``x``
+(along the array) lies ``d + x sin(theta)`` off the plane, so
+
+    E(y, r) = floor + A * mean over x in [x0, x1] of exp(-(d + x sin theta)^2 / (2 w^2))
+    d = (y - c_y) cos(c_r),   theta = r - c_r
+
+with ``y`` (mm) and ``r`` (deg) the probe's displacement from the start along its
+elevation axis and about its vertical axis, ``(c_y, c_r)`` the aligned pose in those
+coordinates, ``w`` the attenuation width (the calibrated translation width), and
+``[x0, x1]`` the lateral extent of the imaged shaft, which the heatmap gives
+(:func:`shaft_extent`, from :func:`vibalign.energy.locate_needle`).  At ``theta = 0`` it
+is the one-axis attenuation model of :func:`vibalign.control.attenuation_model`; the
+mean over the shaft has a closed form in ``erf``.  The shaft's extent is the lever arm
+that couples the two axes: the energy is a ridge along ``d = -x_mid sin(theta)`` (the
+plane crossing the middle of the shaft), falling along the ridge as the turned plane
+leaves the shaft's ends, and only its top, ``(c_y, c_r)``, has the whole shaft in the
+plane.
+
+Every window enters one weighted least-squares fit (:func:`fit_ridge`), weighted as in
+strategy "model" (``energy_sigma``: calibrated repeatability, landscape bumps, the
+window's split-half spread, the noise floor), with the same weak priors on the width and
+the floor fraction; its posterior covariance gives both centres with an interval.
+
+The decision
+------------
+:func:`combined_step` is a pure ``step(state, observation) -> (state, command)``:
+
+1. an opening design of five windows around the start (the start, then ``+-probe_step``
+   in translation and ``+-rotation_probe_step`` in rotation, each one move within the
+   step limits);
+2. then, after every window, the model is fitted to all windows: while its estimate lies
+   farther than a flank from every window seen, the probe goes towards it (steps within
+   the limits, each one a window); near it, the next window is the candidate around the
+   estimate (``+-flank``, ``+-rotation_flank`` and the diagonals) that narrows the two
+   intervals most per window it costs;
+3. it stops when the intervals' half-widths are within ``peak_tolerance`` (mm) and
+   ``rotation_tolerance`` (deg) ("converged") or when the next window would overrun
+   ``combined_positions`` ("budget"), and goes to the estimate.
+
+``no_signal``, ``max_wall_time`` and ``max_iterations`` are decided here too, so
+:func:`vibalign.control.replay_session` reproduces every decision and stop from the
+record.  See docs/algorithm.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .._errors import InputError
+from .._types import Axis
+from ._config import RestoreConfig
+from ._estimator import WIDTH_BOUNDS, energy_sigma
+
+__all__ = [
+    "CombinedCommand",
+    "CombinedObservation",
+    "CombinedState",
+    "RidgeFit",
+    "combined_step",
+    "fit_ridge",
+    "initial_combined_state",
+    "ridge_energy",
+    "shaft_extent",
+]
+
+_SQRT2 = math.sqrt(2.0)
+#: Grid of the fit's starting points: translation and rotation spacing (mm, deg), and
+#: how far beyond the windows seen it reaches.
+_GRID_STEP = (0.25, 1.0)
+_GRID_REACH = (4.0, 15.0)
+#: Starting points refined by least squares (the best of the grid's local minima).
+_STARTS = 4
+#: A shaft estimate is used when locate_needle's confidence is at least this.
+MIN_SHAFT_CONFIDENCE = 0.3
+
+
+# -- the model ---------------------------------------------------------------------------
+def ridge_energy(y, r, *, floor, amplitude, center_mm, center_deg, width, shaft):
+    """The two-dimensional attenuation model (see the module docstring).
+
+    Parameters
+    ----------
+    y, r : array_like
+        Probe displacement from the start: elevation (mm) and rotation (deg).
+    floor, amplitude : float
+    center_mm, center_deg : float
+        The aligned pose in the same coordinates.
+    width : float
+        Attenuation width (mm).
+    shaft : (2,) tuple of float
+        Lateral extent ``(x0, x1)`` of the imaged shaft, mm from the probe's centre line.
+
+    Returns
+    -------
+    energy : ndarray
+        Broadcast shape of ``y`` and ``r``.
+    """
+    from scipy.special import erf
+
+    x0, x1 = float(shaft[0]), float(shaft[1])
+    th = np.radians(np.asarray(r, float) - center_deg)
+    d = (np.asarray(y, float) - center_mm) * math.cos(math.radians(center_deg))
+    s = np.sin(th)
+    a = (d + x0 * s) / (_SQRT2 * width)
+    b = (d + x1 * s) / (_SQRT2 * width)
+    diff = b - a
+    small = np.abs(diff) < 1e-6
+    safe = np.where(small, 1.0, diff)
+    mean = np.where(
+        small, np.exp(-((0.5 * (a + b)) ** 2)), 0.5 * math.sqrt(math.pi) * (erf(b) - erf(a)) / safe
+    )
+    return floor + amplitude * mean
+
+
+@dataclass(frozen=True)
+class RidgeFit:
+    """The two-dimensional attenuation model fitted to the windows so far.
+
+    Attributes
+    ----------
+    center_mm, center_deg : float
+        The aligned pose (displacement from the start).
+    sd_mm, sd_deg : float
+        Their posterior standard deviations (inflated by the reduced chi-square when the
+        residuals exceed the stated uncertainties).
+    floor, amplitude, width : float
+    chi2_red : float
+    shaft : (2,) tuple of float
+    covariance : (5, 5) ndarray
+        Of (floor, amplitude, center_mm, center_deg, width), inflated as the sds are.
+    """
+
+    center_mm: float
+    center_deg: float
+    sd_mm: float
+    sd_deg: float
+    floor: float
+    amplitude: float
+    width: float
+    chi2_red: float
+    shaft: tuple[float, float]
+    covariance: np.ndarray
+
+    @property
+    def params(self) -> np.ndarray:
+        return np.array([self.floor, self.amplitude, self.center_mm, self.center_deg, self.width])
+
+    def predict(self, y, r) -> np.ndarray:
+        return _model(self.params, y, r, self.shaft)
+
+    def variances_after(self, y: float, r: float, sigma: float) -> tuple[float, float]:
+        """Predicted variances of the two centres after one more window at ``(y, r)``."""
+        j = _jacobian(self.params, np.array([y]), np.array([r]), self.shaft)[0]
+        info = _inverse(self.covariance) + np.outer(j, j) / (sigma * sigma)
+        cov = _inverse(info)
+        return float(cov[2, 2]), float(cov[3, 3])
+
+
+def _model(p, y, r, shaft):
+    floor, amp, cy, cr, w = p
+    return ridge_energy(
+        y, r, floor=floor, amplitude=amp, center_mm=cy, center_deg=cr, width=w, shaft=shaft
+    )
+
+
+def _jacobian(p, y, r, shaft) -> np.ndarray:
+    """d model / d params at the points, (N, 5), by central differences."""
+    p = np.asarray(p, float)
+    steps = np.array([1.0, 1.0, 1e-4, 1e-3, 1e-4])  # floor and amplitude enter linearly
+    cols = []
+    for k in range(5):
+        if k == 0:
+            cols.append(np.ones(np.shape(y)))
+            continue
+        if k == 1:
+            q = p.copy()
+            q[0], q[1] = 0.0, 1.0
+            cols.append(_model(q, y, r, shaft))
+            continue
+        hi, lo = p.copy(), p.copy()
+        hi[k] += steps[k]
+        lo[k] -= steps[k]
+        cols.append((_model(hi, y, r, shaft) - _model(lo, y, r, shaft)) / (2 * steps[k]))
+    return np.column_stack(cols)
+
+
+def _inverse(m: np.ndarray) -> np.ndarray:
+    try:
+        return np.linalg.inv(m)
+    except np.linalg.LinAlgError:
+        return np.linalg.pinv(m)
+
+
+def fit_ridge(
+    ys: Sequence[float],
+    rs: Sequence[float],
+    energies: Sequence[float],
+    sigmas: Sequence[float],
+    *,
+    shaft: tuple[float, float],
+    width: float,
+    width_prior_cv: float = 0.3,
+    floor_fraction: float | None = None,
+    floor_prior_sd: float = 0.15,
+    reach_mm: float = 10.0,
+    reach_deg: float = 20.0,
+) -> RidgeFit | None:
+    """Fit the two-dimensional attenuation model to every window, weighted.
+
+    Parameters
+    ----------
+    ys, rs, energies, sigmas : (N,) sequence of float
+        One entry per window: elevation (mm) and rotation (deg) displacement, E_avg and
+        its standard deviation.
+    shaft : (2,) tuple of float
+        Lateral extent of the imaged shaft (mm from the probe's centre line).
+    width : float
+        Prior width (mm, the calibrated translation width).
+    width_prior_cv, floor_fraction, floor_prior_sd
+        The priors, as for :func:`vibalign.control.fit_peak`.
+    reach_mm, reach_deg : float
+        The centres are looked for within these distances of the start (the travel
+        limits).
+
+    Returns
+    -------
+    RidgeFit or None
+        ``None`` with fewer than 4 windows at distinct poses, or when no fit has a
+        positive amplitude.
+
+    Notes
+    -----
+    The model has local minima (the ridge can be matched on either side), so the
+    centres are first searched on a grid (floor and amplitude solved linearly, the width
+    at its prior) and the best few grid points refined by bounded least squares
+    (scipy.optimize.least_squares); the best refinement is kept.
+    """
+    from scipy.optimize import least_squares
+
+    y = np.asarray(ys, float)
+    r = np.asarray(rs, float)
+    e = np.asarray(energies, float)
+    s = np.asarray(sigmas, float)
+    if not (y.shape == r.shape == e.shape == s.shape) or y.ndim != 1:
+        raise ValueError("fit_ridge: ys, rs, energies and sigmas must be 1-D of equal length")
+    poses = {(round(a, 6), round(b, 6)) for a, b in zip(y, r, strict=True)}
+    if len(poses) < 4 or not (width > 0) or e.max() <= 0:
+        return None
+    shaft = (float(min(shaft)), float(max(shaft)))
+    s = np.maximum(s, 1e-12 * float(e.max()))
+    wts = 1.0 / s**2
+
+    # 1. grid over the centres: floor and amplitude by weighted linear least squares
+    ly = max(y.min() - _GRID_REACH[0], -reach_mm)
+    hy = min(y.max() + _GRID_REACH[0], reach_mm)
+    lr = max(r.min() - _GRID_REACH[1], -reach_deg)
+    hr = min(r.max() + _GRID_REACH[1], reach_deg)
+    gy = np.arange(ly, hy + 1e-9, _GRID_STEP[0])
+    gr = np.arange(lr, hr + 1e-9, _GRID_STEP[1])
+    cy, cr = np.meshgrid(gy, gr, indexing="ij")
+    m = _grid_basis(y, r, cy, cr, width, shaft)  # (gy, gr, N)
+    sw, sm, smm = wts.sum(), (wts * m).sum(-1), (wts * m * m).sum(-1)
+    se, sme = (wts * e).sum(), (wts * m * e).sum(-1)
+    det = sw * smm - sm * sm
+    with np.errstate(divide="ignore", invalid="ignore"):
+        amp = (sw * sme - sm * se) / det
+        flo = (se - amp * sm) / sw
+    amp = np.where(np.isfinite(amp) & (amp > 0), amp, 0.0)
+    flo = np.clip(np.where(np.isfinite(flo), flo, 0.0), 0.0, None)
+    res = flo[..., None] + amp[..., None] * m - e
+    cost = (wts * res * res).sum(-1)
+    cost = np.where(amp > 0, cost, np.inf)
+    if not np.isfinite(cost).any():
+        return None
+    starts = _local_minima(cost, _STARTS)
+
+    # 2. refine the best grid points, all parameters free (with the priors)
+    w_sd = width_prior_cv * width
+
+    def residuals(p):
+        out = [(_model(p, y, r, shaft) - e) / s]
+        if w_sd > 0:
+            out.append(np.array([(p[4] - width) / w_sd]))
+        if floor_fraction is not None:
+            fraction = p[0] / max(p[0] + p[1], 1e-300)
+            out.append(np.array([(fraction - floor_fraction) / floor_prior_sd]))
+        return np.concatenate(out)
+
+    w_lo, w_hi = WIDTH_BOUNDS if w_sd > 0 else (1 - 1e-9, 1 + 1e-9)
+    lower = np.array([0.0, 0.0, -reach_mm, -reach_deg, width * w_lo])
+    upper = np.array([np.inf, np.inf, reach_mm, reach_deg, width * w_hi])
+    best = None
+    for i, j in starts:
+        p0 = np.array([flo[i, j], max(amp[i, j], 1e-9 * e.max()), cy[i, j], cr[i, j], width])
+        p0 = np.clip(p0, lower + 1e-9, upper - 1e-9)
+        try:
+            sol = least_squares(residuals, p0, bounds=(lower, upper), x_scale="jac", max_nfev=200)
+        except (ValueError, np.linalg.LinAlgError):
+            continue
+        if best is None or sol.cost < best.cost:
+            best = sol
+    if best is None or not (best.x[1] > 0) or not np.all(np.isfinite(best.x)):
+        return None
+    p = best.x
+    jac = _jacobian(p, y, r, shaft) / s[:, None]
+    info = jac.T @ jac
+    if w_sd > 0:
+        info[4, 4] += 1.0 / w_sd**2
+    else:
+        info[4, 4] = 1.0
+    if floor_fraction is not None:  # the floor prior's row, linearised
+        tot = p[0] + p[1]
+        g = np.array([p[1] / tot**2, -p[0] / tot**2, 0, 0, 0]) / floor_prior_sd
+        info = info + np.outer(g, g)
+    cov = _inverse(info)
+    rr = (_model(p, y, r, shaft) - e) / s
+    n_priors = (1 if w_sd > 0 else 0) + (1 if floor_fraction is not None else 0)
+    dof = y.size - (5 if w_sd > 0 else 4) + n_priors
+    chi2_red = float(np.sum(rr * rr) / dof) if dof > 0 else math.nan
+    cov = cov * (max(1.0, chi2_red) if math.isfinite(chi2_red) else 1.0)
+    return RidgeFit(
+        center_mm=float(p[2]),
+        center_deg=float(p[3]),
+        sd_mm=float(math.sqrt(max(cov[2, 2], 0.0))),
+        sd_deg=float(math.sqrt(max(cov[3, 3], 0.0))),
+        floor=float(p[0]),
+        amplitude=float(p[1]),
+        width=float(p[4]),
+        chi2_red=chi2_red,
+        shaft=shaft,
+        covariance=cov,
+    )
+
+
+def _grid_basis(y, r, cy, cr, width, shaft) -> np.ndarray:
+    """The model's shape (floor 0, amplitude 1) at every window for every grid centre:
+    ``(len(gy), len(gr), N)``."""
+    from scipy.special import erf
+
+    x0, x1 = shaft
+    th = np.radians(r[None, None, :] - cr[..., None])
+    d = (y[None, None, :] - cy[..., None]) * np.cos(np.radians(cr))[..., None]
+    sn = np.sin(th)
+    a = (d + x0 * sn) / (_SQRT2 * width)
+    b = (d + x1 * sn) / (_SQRT2 * width)
+    diff = b - a
+    small = np.abs(diff) < 1e-6
+    safe = np.where(small, 1.0, diff)
+    return np.where(
+        small, np.exp(-((0.5 * (a + b)) ** 2)), 0.5 * math.sqrt(math.pi) * (erf(b) - erf(a)) / safe
+    )
+
+
+def _local_minima(cost: np.ndarray, k: int) -> list[tuple[int, int]]:
+    """Up to ``k`` grid points that are local minima of ``cost``, lowest first."""
+    from scipy.ndimage import minimum_filter
+
+    finite = np.where(np.isfinite(cost), cost, np.inf)
+    local = (finite == minimum_filter(finite, size=3, mode="nearest")) & np.isfinite(finite)
+    idx = np.argwhere(local)
+    order = np.argsort(finite[local])
+    out = [tuple(int(v) for v in idx[o]) for o in order[:k]]
+    if not out:
+        out = [tuple(int(v) for v in np.unravel_index(np.argmin(finite), cost.shape))]
+    return out
+
+
+def shaft_extent(heatmap, *, pixel_mm: float | None) -> tuple[float, float, float] | None:
+    """Lateral extent of the imaged shaft in a heatmap: ``(x0, x1, confidence)``.
+
+    ``x`` in mm from the image's middle column (the probe's centre line), from the two
+    ends of :func:`vibalign.energy.locate_needle`'s energetic segment.  ``None`` when the
+    pixel size is unknown, the heatmap is missing, or the line's confidence is below
+    :data:`MIN_SHAFT_CONFIDENCE`.
+    """
+    if heatmap is None or pixel_mm is None:
+        return None
+    from ..energy import locate_needle
+
+    heat = np.asarray(heatmap, float)
+    if heat.ndim != 2 or not np.isfinite(heat).all() or heat.max() <= 0:
+        return None
+    try:
+        est = locate_needle(heat)
+    except ValueError:
+        return None
+    if est.line_px is None or not est.confidence >= MIN_SHAFT_CONFIDENCE:
+        return None
+    mid = 0.5 * (heat.shape[1] - 1)
+    xs = sorted((float(p[0]) - mid) * float(pixel_mm) for p in est.line_px)
+    return xs[0], xs[1], float(est.confidence)
+
+
+# -- the decision ------------------------------------------------------------------------
+@dataclass(frozen=True)
+class CombinedObservation:
+    """One window as the combined controller sees it.
+
+    Parameters
+    ----------
+    energy : float
+        E_avg (>= 0).
+    position_mm, position_deg : float
+        Measured displacement from the start: elevation (mm) and rotation (deg).
+    noise_floor, spread, elapsed_s : float or None
+        As in :class:`vibalign.control.Observation`.
+    shaft_mm : (2,) tuple of float or None
+        Lateral extent of the imaged shaft in this window's heatmap
+        (:func:`shaft_extent`); ``None``: not found.
+    """
+
+    energy: float
+    position_mm: float
+    position_deg: float
+    noise_floor: float | None = None
+    spread: float | None = None
+    elapsed_s: float | None = None
+    shaft_mm: tuple[float, float] | None = None
+
+
+@dataclass(frozen=True)
+class CombinedCommand:
+    """The requested move (before safety clipping, per axis) and whether the run ends."""
+
+    move_mm: float
+    move_deg: float
+    done: bool = False
+    status: str | None = None
+    note: str = ""
+
+    @property
+    def is_zero(self) -> bool:
+        return self.move_mm == 0.0 and self.move_deg == 0.0
+
+
+@dataclass(frozen=True)
+class CombinedState:
+    """Explicit, immutable state of the combined controller."""
+
+    config: RestoreConfig
+    phase: str = "design"
+    iteration: int = 0
+    origin: tuple[float, float] | None = None
+    history: tuple[tuple[float, float, float, float], ...] = ()  # (mm, deg, E, sigma)
+    shaft: tuple[float, float] | None = None
+    shaft_energy: float = -1.0
+    signal_seen: bool = False
+    estimate: tuple[float, float] | None = None
+    goal: tuple[float, float] | None = None
+    status: str | None = None
+
+
+def initial_combined_state(config: RestoreConfig) -> CombinedState:
+    """The state before the first window (``config.axis`` must be ``"both"``)."""
+    if not isinstance(config, RestoreConfig):
+        raise InputError("initial_combined_state: config must be a RestoreConfig")
+    if config.axis is not Axis.BOTH:
+        raise InputError("initial_combined_state: config.axis must be 'both'")
+    if config.width is None:
+        raise InputError(
+            "axis 'both' needs the attenuation width: run calibrate(axis='both') or set width"
+        )
+    return CombinedState(config=config)
+
+
+def _about_shaft(shaft, deg: float) -> tuple[float, float]:
+    """A rotation by ``deg`` about the middle of the imaged shaft, as (mm, deg): the
+    elevation move that keeps the point where the plane crosses the shaft in place."""
+    mid = 0.0 if shaft is None else 0.5 * (shaft[0] + shaft[1])
+    return -mid * math.sin(math.radians(deg)), deg
+
+
+def _design(cfg: RestoreConfig, shaft) -> tuple[tuple[float, float], ...]:
+    """The opening windows, relative to the start: translations of ``+-probe_step`` and
+    rotations of ``+-rotation_probe_step`` about the middle of the shaft."""
+    t, r = cfg.probe_step, cfg.rotation_probe_step
+    return ((0.0, 0.0), (t, 0.0), _about_shaft(shaft, r), (-t, 0.0), _about_shaft(shaft, -r))
+
+
+def _windows(cfg: RestoreConfig, a, b) -> int:
+    """Windows a move from ``a`` to ``b`` costs (one per step of the slower axis)."""
+    dy, dr = abs(b[0] - a[0]), abs(b[1] - a[1])
+    if dy < 0.5 * cfg.min_step and dr < 0.5 * cfg.min_step_deg:
+        return 0
+    lim = cfg.limits
+    return max(math.ceil(dy / lim.max_step_mm - 1e-9), math.ceil(dr / lim.max_step_deg - 1e-9), 1)
+
+
+def _towards(cfg: RestoreConfig, p, target) -> tuple[float, float]:
+    """The move from ``p`` towards ``target``, scaled down as a whole to one step."""
+    dy, dr = target[0] - p[0], target[1] - p[1]
+    scale = 1.0
+    if abs(dy) > cfg.limits.max_step_mm:
+        scale = min(scale, cfg.limits.max_step_mm / abs(dy))
+    if abs(dr) > cfg.limits.max_step_deg:
+        scale = min(scale, cfg.limits.max_step_deg / abs(dr))
+    return dy * scale, dr * scale
+
+
+def _inside_travel(cfg: RestoreConfig, target) -> tuple[float, float]:
+    ty, tr = cfg.limits.max_travel_mm, cfg.limits.max_travel_deg
+    return (min(max(target[0], -ty), ty), min(max(target[1], -tr), tr))
+
+
+def _sees_signal(cfg: RestoreConfig, obs: CombinedObservation) -> bool:
+    if obs.noise_floor is None or not math.isfinite(obs.noise_floor):
+        return True
+    return obs.energy > cfg.signal_snr * float(obs.noise_floor)
+
+
+def combined_fit(state: CombinedState) -> RidgeFit | None:
+    """The model fitted to the state's windows (``None`` before 4 distinct poses)."""
+    cfg = state.config
+    if not state.history:
+        return None
+    h = np.asarray(state.history, float)
+    shaft = state.shaft if state.shaft is not None else (-20.0, 20.0)
+    return fit_ridge(
+        h[:, 0],
+        h[:, 1],
+        h[:, 2],
+        h[:, 3],
+        shaft=shaft,
+        width=float(cfg.width),
+        width_prior_cv=cfg.width_prior_cv,
+        floor_fraction=cfg.floor_fraction,
+        floor_prior_sd=cfg.floor_prior_sd,
+        reach_mm=cfg.limits.max_travel_mm,
+        reach_deg=cfg.limits.max_travel_deg,
+    )
+
+
+def combined_step(
+    state: CombinedState, observation: CombinedObservation
+) -> tuple[CombinedState, CombinedCommand]:
+    """Advance the combined controller by one window (see the module docstring).
+
+    Parameters
+    ----------
+    state : CombinedState
+        From :func:`initial_combined_state` or the previous call.
+    observation : CombinedObservation
+
+    Returns
+    -------
+    state : CombinedState
+    command : CombinedCommand
+        The requested move per axis, before the safety limits.
+    """
+    if state.phase == "done":
+        raise InputError("combined_step: the controller is done; start again")
+    o = observation
+    vals = (o.energy, o.position_mm, o.position_deg)
+    if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in vals) or o.energy < 0:
+        raise InputError(
+            "combined_step: observation needs a finite energy >= 0 and finite positions, "
+            f"got {o.energy}, {o.position_mm}, {o.position_deg}"
+        )
+    cfg = state.config
+    p = (float(o.position_mm), float(o.position_deg))
+    sigma = energy_sigma(
+        float(o.energy),
+        relative=math.hypot(cfg.repeat_cv, cfg.landscape_cv),
+        spread=o.spread,
+        noise_floor=o.noise_floor,
+        floor_relative=cfg.floor_uncertainty,
+    )
+    shaft, shaft_e = state.shaft, state.shaft_energy
+    if o.shaft_mm is not None and o.energy > shaft_e:
+        # the brightest window's shaft: the clearest band, the plane closest to the needle
+        shaft, shaft_e = (float(o.shaft_mm[0]), float(o.shaft_mm[1])), float(o.energy)
+    st = dataclasses.replace(
+        state,
+        iteration=state.iteration + 1,
+        origin=state.origin if state.origin is not None else p,
+        history=(*state.history, (p[0], p[1], float(o.energy), sigma)),
+        shaft=shaft,
+        shaft_energy=shaft_e,
+        signal_seen=state.signal_seen or _sees_signal(cfg, o),
+    )
+
+    def done(status: str, note: str, target=None):
+        if target is not None:
+            move = (target[0] - p[0], target[1] - p[1])
+            if _windows(cfg, p, target) > 1:  # longer than one step: go there first
+                new = dataclasses.replace(st, phase="goal", goal=target, status=status)
+                return new, CombinedCommand(*_towards(cfg, p, target), note=f"towards {note}")
+            if _windows(cfg, p, target) == 0:
+                move = (0.0, 0.0)
+        else:
+            move = (0.0, 0.0)
+        new = dataclasses.replace(st, phase="done", status=status, goal=None)
+        return new, CombinedCommand(move[0], move[1], done=True, status=status, note=note)
+
+    if o.elapsed_s is not None and o.elapsed_s > cfg.max_wall_s:
+        return done("max_wall_time", f"stopped after {cfg.max_wall_s:g} s (max_wall_s)")
+    if state.phase == "goal" and state.goal is not None:
+        return done(state.status or "converged", "to estimate", state.goal)
+    origin = st.origin
+    design = _design(cfg, st.shaft)
+    if st.iteration < len(design):
+        nxt = design[st.iteration]
+        target = _inside_travel(cfg, (origin[0] + nxt[0], origin[1] + nxt[1]))
+        new = dataclasses.replace(st, phase="design")
+        return new, CombinedCommand(*_towards(cfg, p, target), note="design")
+    if not st.signal_seen:
+        return done("no_signal", "no vibration signal in the opening windows")
+    fit = combined_fit(st)
+    h = st.history
+    best = max(h, key=lambda v: v[2])
+    if fit is None:
+        return done("converged", "to best (no model fit)", (best[0], best[1]))
+    c = _inside_travel(cfg, (fit.center_mm, fit.center_deg))
+    st = dataclasses.replace(st, estimate=c)
+    used = st.iteration
+    z = cfg.confidence_z
+    ft, fr = cfg.flank, cfg.rotation_flank
+
+    def dist(a, b) -> float:  # in flank units
+        return math.hypot((a[0] - b[0]) / ft, (a[1] - b[1]) / fr)
+
+    near = min(dist(c, (v[0], v[1])) for v in h)
+    tight = z * fit.sd_mm <= cfg.peak_tolerance and z * fit.sd_deg <= cfg.rotation_tolerance
+    if tight and near <= 1.0:
+        return done("converged", "to estimate", c)
+    if used >= cfg.max_iterations:
+        return done("max_iterations", "to estimate", c)
+    if near > 1.0:  # far from every window: go and look there
+        if used + _windows(cfg, p, c) + 1 > cfg.combined_positions:
+            return done("budget", "to estimate", c)
+        new = dataclasses.replace(st, phase="approach")
+        return new, CombinedCommand(*_towards(cfg, p, c), note="approach")
+    # near the estimate: the window that narrows both intervals most per window it costs
+    k = 1.0 / math.sqrt(2.0)
+    offsets = [(0.0, 0.0), (ft, 0.0), (-ft, 0.0)]
+    offsets += [_about_shaft(st.shaft, v) for v in (fr, -fr)]
+    for sy in (1, -1):
+        for sr in (1, -1):
+            ay, ar = _about_shaft(st.shaft, sr * k * fr)
+            offsets.append((sy * k * ft + ay, ar))
+    sig_rel = math.hypot(cfg.repeat_cv, cfg.landscape_cv)
+    tol = (cfg.peak_tolerance / z) ** 2, (cfg.rotation_tolerance / z) ** 2
+    now = fit.sd_mm**2 / tol[0] + fit.sd_deg**2 / tol[1]
+    choice, score = None, -math.inf
+    for dy, dr in offsets:
+        x = _inside_travel(cfg, (c[0] + dy, c[1] + dr))
+        cost = _windows(cfg, p, x)
+        if used + max(cost, 1) + max(_windows(cfg, x, c), 1) > cfg.combined_positions:
+            continue
+        e_pred = float(fit.predict(x[0], x[1]))
+        vy, vr = fit.variances_after(x[0], x[1], max(sig_rel * e_pred, 1e-12))
+        gain = (now - (vy / tol[0] + vr / tol[1])) / max(cost, 1)
+        if gain > score:
+            choice, score = x, gain
+    if choice is None:
+        return done("budget", "to estimate", c)
+    new = dataclasses.replace(st, phase="refine")
+    return new, CombinedCommand(*_towards(cfg, p, choice), note="narrow")

@@ -1,0 +1,145 @@
+"""The combined restoration (axis "both"): the two-dimensional model, its fit, the pure
+decision, the closed loop on the simulator and the replay of a combined session."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vibalign import InputError
+from vibalign.control import RestoreConfig, replay_session, restore
+from vibalign.control._combined import (
+    CombinedObservation,
+    combined_step,
+    fit_ridge,
+    initial_combined_state,
+    ridge_energy,
+)
+from vibalign.hardware._worlds import sim_world
+
+SHAFT = (-18.0, 4.0)
+
+
+def _model(y, r, cy=0.4, cr=-6.0, shaft=SHAFT):
+    return ridge_energy(
+        y, r, floor=40.0, amplitude=260.0, center_mm=cy, center_deg=cr, width=1.4, shaft=shaft
+    )
+
+
+def test_ridge_energy_is_the_one_axis_model_without_rotation():
+    y = np.linspace(-3, 3, 13)
+    e = _model(y, -6.0)
+    assert np.allclose(e, 40 + 260 * np.exp(-0.5 * ((y - 0.4) * np.cos(np.radians(6)) / 1.4) ** 2))
+
+
+def test_ridge_energy_peaks_at_the_centre_and_is_a_ridge():
+    gy, gr = np.meshgrid(np.linspace(-3, 3, 121), np.linspace(-18, 6, 97), indexing="ij")
+    e = _model(gy, gr)
+    i, j = np.unravel_index(np.argmax(e), e.shape)
+    assert abs(gy[i, j] - 0.4) <= 0.05 and abs(gr[i, j] + 6.0) <= 0.25
+    # turned 8 deg, the best translation puts the plane across the shaft's middle
+    col = _model(np.linspace(-4, 4, 801), -6.0 + 8.0)
+    y_best = np.linspace(-4, 4, 801)[np.argmax(col)]
+    mid = 0.5 * (SHAFT[0] + SHAFT[1])
+    assert y_best - 0.4 == pytest.approx(
+        -mid * np.sin(np.radians(8)) / np.cos(np.radians(6)), abs=0.03
+    )
+
+
+def test_fit_ridge_recovers_drawn_centres_from_noisy_windows():
+    rng = np.random.default_rng(11)
+    errors = []
+    for _ in range(10):
+        cy, cr = rng.uniform(-3, 3), rng.uniform(-12.5, 12.5)
+        y = rng.uniform(-4, 4, 14)
+        r = rng.uniform(-15, 15, 14)
+        e = _model(y, r, cy, cr)
+        e = e * (1 + 0.01 * rng.standard_normal(e.size))
+        f = fit_ridge(y, r, e, 0.01 * e, shaft=SHAFT, width=1.4, floor_fraction=40 / 300)
+        errors.append((abs(f.center_mm - cy), abs(f.center_deg - cr)))
+    err = np.array(errors)
+    assert np.sum((err[:, 0] < 0.1) & (err[:, 1] < 0.5)) >= 9
+
+
+def test_fit_ridge_needs_four_poses():
+    assert fit_ridge([0, 1, 0], [0, 0, 5], [1, 2, 3], [0.1] * 3, shaft=SHAFT, width=1.4) is None
+    with pytest.raises(ValueError, match="equal length"):
+        fit_ridge([0, 1], [0], [1, 2], [1, 1], shaft=SHAFT, width=1.4)
+
+
+def test_combined_step_converges_on_a_model_landscape_within_the_budget():
+    """The pure decision on drawn model landscapes (no images): rate within tolerance."""
+    rng = np.random.default_rng(5)
+    cfg = RestoreConfig(axis="both", width=1.4, floor_fraction=0.15, pixel_mm=0.16)
+    good = 0
+    for _ in range(8):
+        cy, cr = rng.uniform(-3, 3), rng.uniform(-12.5, 12.5)
+        state, p, cmd = initial_combined_state(cfg), (0.0, 0.0), None
+        for _ in range(cfg.combined_positions + 2):
+            e = float(_model(p[0], p[1], cy, cr)) * (1 + 0.01 * rng.standard_normal())
+            obs = CombinedObservation(e, p[0], p[1], noise_floor=2.0, shaft_mm=SHAFT)
+            state, cmd = combined_step(state, obs)
+            assert abs(cmd.move_mm) <= cfg.limits.max_step_mm + 1e-9
+            assert abs(cmd.move_deg) <= cfg.limits.max_step_deg + 1e-9
+            p = (p[0] + cmd.move_mm, p[1] + cmd.move_deg)
+            if cmd.done:
+                break
+        assert cmd.done and state.iteration <= cfg.combined_positions
+        good += abs(p[0] - cy) < 0.2 and abs(p[1] - cr) < 0.6
+    assert good >= 7
+
+
+def test_combined_needs_width_and_pixel_size():
+    with pytest.raises(InputError, match="width"):
+        initial_combined_state(RestoreConfig(axis="both"))
+    w = sim_world(seed=1, preset="small")
+    with pytest.raises(InputError, match="pixel_mm"):
+        restore(w.robot, w.source, w.vibrator, RestoreConfig(axis="both", width=1.4))
+
+
+def _small_config(world) -> RestoreConfig:
+    # the small preset's calibrated translation width is close to the default's
+    return RestoreConfig(
+        axis="both", width=1.4, floor_fraction=0.2, pixel_mm=world.sim.imaging.pixel_mm[1]
+    )
+
+
+def test_combined_restore_records_both_coordinates_and_replays(tmp_path):
+    from vibalign.session import H5SessionWriter
+
+    w = sim_world(seed=3, preset="small")
+    w.sim.misalign(offset_mm=1.2, rotation_deg=-6.0)
+    path = tmp_path / "both.h5"
+    s = restore(
+        w.robot,
+        w.source,
+        w.vibrator,
+        _small_config(w),
+        sinks=[H5SessionWriter(path, fsync=False)],
+        **w.restore_kwargs(),
+    )
+    assert s.status in ("converged", "budget")
+    acqs = s.acquisitions
+    assert all("position_deg" in a.extra for a in acqs[:-1])
+    assert any(abs(a.extra["position_deg"]) > 1 for a in acqs)  # the rotation moved
+    for a in acqs[:-1]:  # every move within each axis's step limit
+        mm, deg = a.extra["move_sent"]
+        assert abs(mm) <= 2.0 + 1e-9 and abs(deg) <= 5.0 + 1e-9
+    rep = replay_session(path)
+    assert rep.energies_match and rep.decisions_match
+    assert len(rep.decisions) >= 6
+    assert all(len(d["move_replayed"]) == 2 for d in rep.decisions)
+    assert any(d["move_replayed"][1] != 0 for d in rep.decisions)
+
+
+def test_replay_of_combined_session_detects_a_changed_decision(tmp_path):
+    from vibalign.session import H5SessionWriter
+
+    w = sim_world(seed=4, preset="small")
+    w.sim.misalign(offset_mm=-1.0, rotation_deg=5.0)
+    path = tmp_path / "both.h5"
+    cfg = _small_config(w)
+    restore(w.robot, w.source, w.vibrator, cfg, sinks=[H5SessionWriter(path, fsync=False)],
+            **w.restore_kwargs())  # fmt: skip
+    other = replay_session(path, config=cfg.replace(probe_step=1.0))
+    assert other.config_override and other.decision_differences
