@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -87,10 +88,17 @@ def register(app: typer.Typer) -> None:
     def restore_cmd(
         world: Annotated[str, typer.Option("--world", help="sim, ur or ros.")] = "sim",
         axis: Annotated[
-            str, typer.Option("--axis", help="translation (mm) or rotation (deg).")
+            str,
+            typer.Option(
+                "--axis", help="translation (mm), rotation (deg) or both (an unknown combination)."
+            ),
         ] = "translation",
         config: Annotated[
             Path | None, typer.Option("--config", help="TOML from vibalign calibrate.")
+        ] = None,
+        pixel_mm: Annotated[
+            float | None,
+            typer.Option("--pixel-mm", help="--axis both on a rig: lateral pixel size (mm)."),
         ] = None,
         record: Annotated[
             Path | None, typer.Option("--record", help="Write the session (HDF5).")
@@ -160,6 +168,8 @@ def register(app: typer.Typer) -> None:
             cfg = cfg.replace(strategy=strategy)
         if metric:
             cfg = cfg.replace(metric=metric)
+        if pixel_mm is not None:
+            cfg = cfg.replace(pixel_mm=pixel_mm)
         if world != "sim" and (offset_mm or rotation_deg):
             raise fail("--offset-mm / --rotation-deg only apply to --world sim")
         if dry_run and world != "ur":
@@ -225,9 +235,13 @@ def register(app: typer.Typer) -> None:
         else:
             print(f"{session.status}: {session.message}")
             if before is not None:
-                key = cfg.axis.truth_key
-                print(f"true misalignment: {before[key]:+.3f} -> {after[key]:+.3f} {cfg.axis.unit}")
-        if session.status != "converged":
+                for one in cfg.axis.single:
+                    key = one.truth_key
+                    print(
+                        f"true misalignment: {before[key]:+.3f} -> {after[key]:+.3f} {one.unit}"
+                    )
+        ended = ("converged", "budget") if cfg.axis.value == "both" else ("converged",)
+        if session.status not in ended:
             raise typer.Exit(1)
 
     @app.command("calibrate")
@@ -238,7 +252,12 @@ def register(app: typer.Typer) -> None:
         ),
         world: Annotated[str, typer.Option("--world", help="sim, ur or ros.")] = "sim",
         axis: Annotated[
-            str, typer.Option("--axis", help="translation (mm) or rotation (deg).")
+            str,
+            typer.Option(
+                "--axis",
+                help="translation (mm), rotation (deg) or both (the translation sweep, into an "
+                "axis-both config).",
+            ),
         ] = "translation",
         seed: Annotated[int, typer.Option("--seed", help="Sim: tissue / noise seed.")] = 0,
         preset: Annotated[
@@ -289,6 +308,9 @@ def register(app: typer.Typer) -> None:
                 config=RestoreConfig(axis=axis, metric=metric),
                 sleep=w.sleep,
             )
+            if result.config.axis.value == "both" and w.sim is not None:
+                pixel = float(w.sim.imaging.pixel_mm[1])  # the image's columns, mm
+                result = dataclasses.replace(result, config=result.config.replace(pixel_mm=pixel))
         fit = result.fit
         result.config.to_toml(
             output,
