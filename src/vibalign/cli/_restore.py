@@ -237,9 +237,7 @@ def register(app: typer.Typer) -> None:
             if before is not None:
                 for one in cfg.axis.single:
                     key = one.truth_key
-                    print(
-                        f"true misalignment: {before[key]:+.3f} -> {after[key]:+.3f} {one.unit}"
-                    )
+                    print(f"true misalignment: {before[key]:+.3f} -> {after[key]:+.3f} {one.unit}")
         ended = ("converged", "budget") if cfg.axis.value == "both" else ("converged",)
         if session.status not in ended:
             raise typer.Exit(1)
@@ -446,3 +444,59 @@ def register(app: typer.Typer) -> None:
         else:
             print(format_table(result))
             print(f"results: {out}")
+
+    @bench.command("combined")
+    @user_errors
+    def bench_combined(
+        trials: Annotated[int, typer.Option("--trials", help="Drawn trials.")] = 10,
+        workers: Annotated[int, typer.Option("--workers", help="Parallel processes.")] = 1,
+        preset: Annotated[
+            str, typer.Option("--preset", help="Simulator preset: default or realistic.")
+        ] = "default",
+        seed: Annotated[int, typer.Option("--seed", help="Seed of the trial draw.")] = 0,
+        baselines: Annotated[
+            bool,
+            typer.Option(
+                "--baselines/--no-baselines",
+                help="Also run sequential translation-then-rotation and alternating "
+                "coordinate search on the same trials.",
+            ),
+        ] = True,
+        out: Annotated[Path, typer.Option("--out", help="Result JSON.")] = Path(
+            "benchmarks/results/combined.json"
+        ),
+        json_out: Annotated[bool, typer.Option("--json", help="Print the summary JSON.")] = False,
+        scheduler: Annotated[
+            str | None,
+            typer.Option("--scheduler", help="Dask: 'local' or tcp://HOST:PORT (vibalign[dask])."),
+        ] = None,
+    ) -> None:
+        """Unknown combined offsets (|d| <= 3 mm, |theta| <= 12.5 deg) in simulation."""
+        from ..control._benchmark import run_combined_benchmark
+
+        result = run_combined_benchmark(
+            trials=trials,
+            workers=workers,
+            preset=preset,
+            seed=seed,
+            baselines=baselines,
+            out=out,
+            log=None if json_out else (lambda m: print(m, file=sys.stderr)),
+            scheduler=scheduler,
+        )
+        keys = ("translation", "rotation", "positions_mean", "trials", "baselines")
+        summary = {k: result[k] for k in keys}
+        if json_out:
+            echo_json(summary)
+            return
+        print(f"combined restoration (SIMULATION, preset {preset}, seed {seed})")
+        rows = [("axis both", summary), *result["baselines"].items()]
+        print(f"{'method':<12} {'mm mean/std/worst':>22} {'deg mean/std/worst':>22} positions")
+        for name, s in rows:
+            t, r = s["translation"], s["rotation"]
+            print(
+                f"{name:<12} {t['mean_mm']:6.3f} {t['std_mm']:6.3f} {t['worst_mm']:6.3f}   "
+                f"{r['mean_deg']:6.3f} {r['std_deg']:6.3f} {r['worst_deg']:6.3f}   "
+                f"{s['positions_mean']:.1f}"
+            )
+        print(f"results: {out}")

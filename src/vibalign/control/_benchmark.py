@@ -29,7 +29,9 @@ __all__ = [
     "ROTATIONS_DEG",
     "TRANSLATIONS_MM",
     "box_plot",
+    "combined_specs",
     "format_table",
+    "run_combined_benchmark",
     "run_paper_benchmark",
     "run_trial",
     "summarize",
@@ -324,4 +326,178 @@ def run_paper_benchmark(
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(json_safe(result), indent=1), encoding="utf-8")
         result["box_plot"] = str(box_plot(results, out.with_suffix(".png")))
+    return result
+
+
+# -- the combined restoration (axis "both"), with its baselines ------------------------------
+#: Methods of ``vibalign benchmark combined``, all on the same drawn trials.
+COMBINED_METHODS = ("combined", "sequential", "alternating")
+#: Alternating coordinate search: translation then rotation, repeated until a cycle moves
+#: less than these (mm, deg), at most this many cycles.
+ALTERNATING_STOP = (0.1, 0.5)
+ALTERNATING_CYCLES = 3
+
+
+def combined_specs(trials: int, *, seed: int = 0, preset: str = "default") -> list[dict[str, Any]]:
+    """Drawn trials of the combined protocol: offset ``|d| <= 3`` mm and rotation
+    ``|theta| <= 12.5`` deg drawn jointly (uniform), needle angle 35-65 deg, tip depth
+    27-33 mm, skin entry 2-8 mm beyond the array; each trial its own tissue seed."""
+    if trials < 1:
+        raise InputError("trials: need at least 1 trial")
+    rng = np.random.default_rng([seed, 0xB07])
+    specs = []
+    for k in range(trials):
+        specs.append(
+            {
+                "id": k,
+                "axis": "both",
+                "offset_mm": round(float(rng.uniform(-3.0, 3.0)), 3),
+                "rotation_deg": round(float(rng.uniform(-12.5, 12.5)), 3),
+                "seed": int(seed * 100_003 + 50_000 + k),
+                "preset": preset,
+                "overrides": {
+                    "insertion_angle_deg": round(float(rng.uniform(35, 65)), 2),
+                    "tip_depth_mm": round(float(rng.uniform(27, 33)), 2),
+                    **_placement("inplane", float(rng.uniform(*ENTRY_GAP_MM)), preset),
+                },
+            }
+        )
+    return specs
+
+
+def combined_configs(*, preset: str = "default", seed: int = 99_991) -> dict[str, Any]:
+    """The reference calibrations: axis "both" and the two single axes (the baselines),
+    each on the reference world, ``e_max`` left to the running maximum."""
+    from ..hardware._worlds import sim_world
+    from ._calibrate import calibrate
+
+    out = reference_configs(preset=preset, strategy="flank", seed=seed)
+    w = sim_world(seed=seed, preset=preset, **_placement("inplane", 5.0, preset))
+    cal = calibrate(w.robot, w.source, w.vibrator, axis="both", config=RestoreConfig(axis="both"))
+    cfg = cal.config.replace(e_max=None, pixel_mm=float(w.sim.imaging.pixel_mm[1]))
+    out["both"] = {"config": cfg.to_dict(), "calibration": cal.summary()}
+    return out
+
+
+def run_combined_trial(spec: dict[str, Any], job: dict[str, Any]) -> dict[str, Any]:
+    """One trial of one method (top-level so that worker processes can run it)."""
+    from ..hardware._worlds import sim_world
+    from ._loop import restore
+
+    method, configs = job["method"], job["configs"]
+    t0 = time.perf_counter()
+    w = sim_world(seed=spec["seed"], preset=spec["preset"], **spec["overrides"])
+    w.sim.misalign(offset_mm=spec["offset_mm"], rotation_deg=spec["rotation_deg"])
+    kw = w.restore_kwargs()
+    positions, statuses = 0, []
+
+    def run(name: str):
+        nonlocal positions
+        s = restore(w.robot, w.source, w.vibrator, RestoreConfig.from_dict(configs[name]),
+                    keep_frames=False, **kw)  # fmt: skip
+        positions += len(s)
+        statuses.append(str(s.status))
+        return s
+
+    if method == "combined":
+        run("both")
+    elif method == "sequential":
+        run("translation")
+        run("rotation")
+    elif method == "alternating":
+        for _ in range(ALTERNATING_CYCLES):
+            before = w.robot.pose()
+            run("translation")
+            run("rotation")
+            rel = w.robot.pose().relative_to(before)
+            if abs(rel[1]) < ALTERNATING_STOP[0] and abs(rel[5]) < ALTERNATING_STOP[1]:
+                break
+    else:
+        raise InputError(f"method: expected one of {', '.join(COMBINED_METHODS)}, got {method!r}")
+    truth = w.truth()
+    return {
+        "id": spec["id"],
+        "method": method,
+        "offset_mm": spec["offset_mm"],
+        "rotation_deg": spec["rotation_deg"],
+        "overrides": spec["overrides"],
+        "final_mm": float(truth["offset_mm"]),
+        "final_deg": float(truth["rotation_deg"]),
+        "positions": positions,
+        "statuses": statuses,
+        "cnr_after": float(w.sim.needle_cnr()),
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def _combined_stats(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    mm = np.abs([r["final_mm"] for r in rows])
+    deg = np.abs([r["final_deg"] for r in rows])
+    return {
+        "translation": {
+            "mean_mm": float(mm.mean()),
+            "std_mm": float(mm.std(ddof=1)) if mm.size > 1 else 0.0,
+            "worst_mm": float(mm.max()),
+        },
+        "rotation": {
+            "mean_deg": float(deg.mean()),
+            "std_deg": float(deg.std(ddof=1)) if deg.size > 1 else 0.0,
+            "worst_deg": float(deg.max()),
+        },
+        "positions_mean": float(np.mean([r["positions"] for r in rows])),
+        "trials": len(rows),
+    }
+
+
+def run_combined_benchmark(
+    *,
+    trials: int = 10,
+    workers: int = 1,
+    preset: str = "default",
+    seed: int = 0,
+    baselines: bool = True,
+    out: str | Path | None = "benchmarks/results/combined.json",
+    log: Callable[[str], None] | None = None,
+    scheduler: str | None = None,
+) -> dict[str, Any]:
+    """``vibalign benchmark combined``: restore drawn combined offsets with axis "both"
+    and, on the same trials, the baselines (sequential translation-then-rotation with
+    the single-axis controller; alternating coordinate search).
+
+    Returns
+    -------
+    result : dict
+        The ``--json`` object: ``translation``, ``rotation``, ``positions_mean``,
+        ``trials`` (the combined method's), ``baselines`` (the same per baseline), plus
+        ``rows``, ``configs``, ``preset``, ``seed``, ``wall_s``.
+    """
+    if workers < 1:
+        raise InputError("workers: need at least 1")
+    scheduler = check_scheduler(scheduler)
+    t0 = time.perf_counter()
+    configs = {k: v["config"] for k, v in combined_configs(preset=preset).items()}
+    specs = combined_specs(trials, seed=seed, preset=preset)
+    methods = COMBINED_METHODS if baselines else ("combined",)
+    tasks = [(s, {"method": m, "configs": configs}) for m in methods for s in specs]
+    if log:
+        log(f"benchmark combined: {len(tasks)} runs ({', '.join(methods)})")
+    rows = list(
+        map_tasks(run_combined_trial, [t[0] for t in tasks], [t[1] for t in tasks],
+                  workers=workers, scheduler=scheduler)
+    )  # fmt: skip
+    by = {m: [r for r in rows if r["method"] == m] for m in methods}
+    result = {
+        **_combined_stats(by["combined"]),
+        "baselines": {m: _combined_stats(by[m]) for m in methods if m != "combined"},
+        "preset": preset,
+        "seed": seed,
+        "simulated": True,
+        "rows": rows,
+        "configs": configs,
+        "wall_s": time.perf_counter() - t0,
+    }
+    if out is not None:
+        out = Path(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(json_safe(result), indent=1), encoding="utf-8")
     return result
