@@ -143,3 +143,26 @@ def test_replay_of_combined_session_detects_a_changed_decision(tmp_path):
             **w.restore_kwargs())  # fmt: skip
     other = replay_session(path, config=cfg.replace(probe_step=1.0))
     assert other.config_override and other.decision_differences
+
+
+def test_fit_profile_recovers_drawn_centres_from_noisy_profiles():
+    from vibalign.control._combined import fit_profile
+
+    rng = np.random.default_rng(12)
+    bins = np.arange(-18.0, 4.1, 3.0)
+    errors = []
+    for _ in range(10):
+        cy, cr = rng.uniform(-3, 3), rng.uniform(-12.5, 12.5)
+        floors, amps = rng.uniform(100, 300, bins.size), rng.uniform(800, 2000, bins.size)
+        y, r = rng.uniform(-4, 4, 8), rng.uniform(-15, 15, 8)
+        profiles = []
+        for yi, ri in zip(y, r, strict=True):
+            d = (yi - cy) * np.cos(np.radians(cr))
+            g = np.exp(-((d + bins * np.sin(np.radians(ri - cr))) ** 2) / (2 * 1.4**2))
+            e = (floors + amps * g) * (1 + 0.02 * rng.standard_normal(bins.size))
+            profiles.append(tuple(zip(bins.tolist(), e.tolist(), strict=True)))
+        f = fit_profile(y, r, profiles, width=1.4)
+        errors.append((abs(f.center_mm - cy), abs(f.center_deg - cr)))
+    err = np.array(errors)
+    assert np.sum((err[:, 0] < 0.1) & (err[:, 1] < 0.5)) >= 9
+    assert fit_profile(y[:3], r[:3], profiles[:3], width=1.4) is None  # too few poses

@@ -67,12 +67,16 @@ __all__ = [
     "CombinedCommand",
     "CombinedObservation",
     "CombinedState",
+    "ProfileFit",
     "RidgeFit",
     "combined_step",
+    "fit_profile",
     "fit_ridge",
     "initial_combined_state",
     "ridge_energy",
     "shaft_extent",
+    "shaft_profile",
+    "shaft_view",
 ]
 
 _SQRT2 = math.sqrt(2.0)
@@ -82,6 +86,8 @@ _GRID_STEP = (0.25, 1.0)
 _GRID_REACH = (4.0, 15.0)
 #: Starting points refined by least squares (the best of the grid's local minima).
 _STARTS = 4
+#: A candidate within this many flanks of a pose already seen is not measured again.
+REPEAT_RADIUS = 0.25
 #: A shaft estimate is used when locate_needle's confidence is at least this.
 MIN_SHAFT_CONFIDENCE = 0.3
 
@@ -377,14 +383,8 @@ def _local_minima(cost: np.ndarray, k: int) -> list[tuple[int, int]]:
     return out
 
 
-def shaft_extent(heatmap, *, pixel_mm: float | None) -> tuple[float, float, float] | None:
-    """Lateral extent of the imaged shaft in a heatmap: ``(x0, x1, confidence)``.
-
-    ``x`` in mm from the image's middle column (the probe's centre line), from the two
-    ends of :func:`vibalign.energy.locate_needle`'s energetic segment.  ``None`` when the
-    pixel size is unknown, the heatmap is missing, or the line's confidence is below
-    :data:`MIN_SHAFT_CONFIDENCE`.
-    """
+def _located(heatmap, pixel_mm):
+    """``(heat, estimate)`` of a usable heatmap, or None (see :func:`shaft_extent`)."""
     if heatmap is None or pixel_mm is None:
         return None
     from ..energy import locate_needle
@@ -398,9 +398,285 @@ def shaft_extent(heatmap, *, pixel_mm: float | None) -> tuple[float, float, floa
         return None
     if est.line_px is None or not est.confidence >= MIN_SHAFT_CONFIDENCE:
         return None
+    return heat, est
+
+
+def shaft_view(heatmap, *, pixel_mm: float | None):
+    """``(shaft_extent, shaft_profile)`` of one heatmap from one line fit."""
+    found = _located(heatmap, pixel_mm)
+    if found is None:
+        return None, None
+    return _extent(*found, pixel_mm), _profile(*found, pixel_mm)
+
+
+def shaft_extent(heatmap, *, pixel_mm: float | None) -> tuple[float, float, float] | None:
+    """Lateral extent of the imaged shaft in a heatmap: ``(x0, x1, confidence)``.
+
+    ``x`` in mm from the image's middle column (the probe's centre line), from the two
+    ends of :func:`vibalign.energy.locate_needle`'s energetic segment.  ``None`` when the
+    pixel size is unknown, the heatmap is missing, or the line's confidence is below
+    :data:`MIN_SHAFT_CONFIDENCE`.
+    """
+    found = _located(heatmap, pixel_mm)
+    return None if found is None else _extent(*found, pixel_mm)
+
+
+def _extent(heat, est, pixel_mm):
     mid = 0.5 * (heat.shape[1] - 1)
     xs = sorted((float(p[0]) - mid) * float(pixel_mm) for p in est.line_px)
     return xs[0], xs[1], float(est.confidence)
+
+
+#: Lateral bins (mm) of the shaft's energy profile, and half the band across the shaft
+#: (mm) whose mean energy each bin takes.
+PROFILE_BIN_MM = 3.0
+PROFILE_BAND_MM = 1.5
+
+
+def shaft_profile(heatmap, *, pixel_mm: float | None) -> tuple[tuple[float, float], ...] | None:
+    """The heatmap's energy along the shaft, binned by lateral position.
+
+    The shaft is :func:`vibalign.energy.locate_needle`'s line in this heatmap; each bin
+    of :data:`PROFILE_BIN_MM` of lateral position (mm from the image's middle column,
+    bins centred on multiples of the bin width) that the energetic segment covers gives
+    the mean energy of the band within :data:`PROFILE_BAND_MM` of the line.
+
+    Returns
+    -------
+    profile : tuple of (x_mm, energy) pairs, or None
+        ``None`` as for :func:`shaft_extent`.
+    """
+    found = _located(heatmap, pixel_mm)
+    return None if found is None else _profile(*found, pixel_mm)
+
+
+def _profile(heat, est, pixel_mm):
+    from scipy.ndimage import map_coordinates
+
+    (c0, r0), (c1, r1) = est.line_px
+    n = max(int(math.hypot(c1 - c0, r1 - r0)), 2)
+    t = np.linspace(0.0, 1.0, n)
+    a = math.radians(est.angle_deg)
+    half = max(round(PROFILE_BAND_MM / float(pixel_mm)), 1)
+    across = np.arange(-half, half + 1)
+    cc = c0 + t[:, None] * (c1 - c0) - across[None, :] * math.sin(a)
+    rr = r0 + t[:, None] * (r1 - r0) + across[None, :] * math.cos(a)
+    vals = map_coordinates(heat, [rr.ravel(), cc.ravel()], order=1, mode="nearest")
+    along = vals.reshape(cc.shape).mean(axis=1)
+    mid = 0.5 * (heat.shape[1] - 1)
+    x = (c0 + t * (c1 - c0) - mid) * float(pixel_mm)
+    k = np.round(x / PROFILE_BIN_MM).astype(int)
+    out = []
+    for b in np.unique(k):
+        sel = k == b
+        if sel.sum() * float(pixel_mm) >= 0.5 * PROFILE_BIN_MM:  # at least half a bin
+            out.append((float(b * PROFILE_BIN_MM), float(along[sel].mean())))
+    return tuple(out) if len(out) >= 2 else None
+
+
+@dataclass(frozen=True)
+class ProfileFit:
+    """The per-bin model fitted to the shaft's energy profiles of the windows so far.
+
+    Each lateral bin ``k`` of the shaft has its own floor and amplitude (the tissue
+    around that part of the shaft), and its energy in window ``i`` is
+    ``f_k + a_k exp(-(d_i + x_k sin theta_i)^2 / (2 w^2))``: one window sees the
+    distance of every part of the shaft from its plane, so both centres follow from few
+    windows.
+
+    Attributes
+    ----------
+    center_mm, center_deg, sd_mm, sd_deg, width, chi2_red
+        As in :class:`RidgeFit`.
+    bins : (K,) ndarray
+        Lateral bin centres (mm).
+    floors, amplitudes : (K,) ndarray
+    covariance : (3, 3) ndarray
+        Of (center_mm, center_deg, width), the bins' floors and amplitudes profiled out.
+    profile_cv : float
+        Relative standard deviation assumed for one bin's energy.
+    """
+
+    center_mm: float
+    center_deg: float
+    sd_mm: float
+    sd_deg: float
+    width: float
+    chi2_red: float
+    bins: np.ndarray
+    floors: np.ndarray
+    amplitudes: np.ndarray
+    covariance: np.ndarray
+    profile_cv: float
+
+    def _shape(self, p, y, r):
+        cy, cr, w = p
+        th = math.radians(r - cr)
+        d = (y - cy) * math.cos(math.radians(cr))
+        return np.exp(-((d + self.bins * math.sin(th)) ** 2) / (2 * w * w))
+
+    def variances_after(self, y: float, r: float, sigma: float | None = None):
+        """Predicted variances of the two centres after one more window at ``(y, r)``
+        (the bins' floors and amplitudes held at their estimates)."""
+        p = np.array([self.center_mm, self.center_deg, self.width])
+        e = self.floors + self.amplitudes * self._shape(p, y, r)
+        sig = np.maximum(self.profile_cv * e, 1e-12)
+        steps = (1e-4, 1e-3, 1e-4)
+        jac = []
+        for k, h in enumerate(steps):
+            hi, lo = p.copy(), p.copy()
+            hi[k] += h
+            lo[k] -= h
+            jac.append(self.amplitudes * (self._shape(hi, y, r) - self._shape(lo, y, r)) / (2 * h))
+        j = np.column_stack(jac) / sig[:, None]
+        cov = _inverse(_inverse(self.covariance) + j.T @ j)
+        return float(cov[0, 0]), float(cov[1, 1])
+
+
+def _bin_table(profiles, ys, rs):
+    """Windows with a profile, as arrays: poses (N,), bins (K,), energies (N, K) with
+    NaN where a window's segment does not cover a bin."""
+    keep = [i for i, p in enumerate(profiles) if p]
+    bins = sorted({x for i in keep for x, _ in profiles[i]})
+    col = {x: j for j, x in enumerate(bins)}
+    table = np.full((len(keep), len(bins)), np.nan)
+    for row, i in enumerate(keep):
+        for x, e in profiles[i]:
+            table[row, col[x]] = e
+    return np.asarray(ys, float)[keep], np.asarray(rs, float)[keep], np.array(bins), table
+
+
+def fit_profile(
+    ys: Sequence[float],
+    rs: Sequence[float],
+    profiles: Sequence[Sequence[tuple[float, float]] | None],
+    *,
+    width: float,
+    width_prior_cv: float = 0.3,
+    profile_cv: float = 0.05,
+    reach_mm: float = 10.0,
+    reach_deg: float = 20.0,
+) -> ProfileFit | None:
+    """Fit the per-bin model (:class:`ProfileFit`) to the windows' shaft profiles.
+
+    Parameters
+    ----------
+    ys, rs : (N,) sequence of float
+        Poses of the windows (mm, deg from the start).
+    profiles : (N,) sequence
+        Each window's :func:`shaft_profile` (``None``: the window is left out).
+    width : float
+        Prior attenuation width (mm).
+    width_prior_cv : float
+    profile_cv : float
+        Relative standard deviation of one bin's energy (speckle of a few hundred
+        pixels, the landscape's bumps); the covariance is inflated by the reduced
+        chi-square when the residuals say more.
+    reach_mm, reach_deg : float
+        The centres are looked for within these distances of the start.
+
+    Returns
+    -------
+    ProfileFit or None
+        ``None`` with fewer than 4 windows with a profile at distinct poses or fewer
+        than 2 bins seen by at least 3 windows.
+
+    Notes
+    -----
+    Variable projection: for given centres and width, each bin's floor and amplitude
+    are a weighted linear least-squares fit; the centres are searched on a grid (width
+    at its prior), and the best grid points refined with the width free
+    (scipy.optimize.least_squares on the projected residuals, whose Jacobian gives the
+    centres' covariance with the linear parameters profiled out).
+    """
+    from scipy.optimize import least_squares
+
+    if len(ys) != len(rs) or len(ys) != len(profiles):
+        raise ValueError("fit_profile: ys, rs and profiles must have equal length")
+    y, r, bins, table = _bin_table(profiles, ys, rs)
+    if len({(round(a, 6), round(b, 6)) for a, b in zip(y, r, strict=True)}) < 4:
+        return None
+    seen = np.sum(np.isfinite(table), axis=0)
+    keep = seen >= 3
+    if keep.sum() < 2 or not (width > 0):
+        return None
+    bins, table = bins[keep], table[:, keep]
+    mask = np.isfinite(table)
+    e = np.where(mask, table, 0.0)
+    sig = np.maximum(profile_cv * np.abs(e), 1e-12 * max(float(np.nanmax(table)), 1e-300))
+    wts = np.where(mask, 1.0 / sig**2, 0.0)  # (N, K)
+
+    def shapes(cy, cr, w):  # broadcast over leading grid axes: (..., N, K)
+        cy, cr = np.asarray(cy, float)[..., None, None], np.asarray(cr, float)[..., None, None]
+        th = np.radians(r[:, None] - cr)
+        d = (y[:, None] - cy) * np.cos(np.radians(cr))
+        return np.exp(-((d + bins[None, :] * np.sin(th)) ** 2) / (2 * w * w))
+
+    def project(m):  # per-bin linear fit: floors, amplitudes, weighted residuals
+        sw, se = wts.sum(-2), (wts * e).sum(-2)
+        sm, smm, sme = (wts * m).sum(-2), (wts * m * m).sum(-2), (wts * m * e).sum(-2)
+        det = sw * smm - sm * sm
+        with np.errstate(divide="ignore", invalid="ignore"):
+            amp = np.where(det > 0, (sw * sme - sm * se) / det, 0.0)
+        amp = np.clip(amp, 0.0, None)
+        flo = np.clip((se - amp * sm) / np.maximum(sw, 1e-300), 0.0, None)
+        res = (flo[..., None, :] + amp[..., None, :] * m - e) * np.sqrt(wts)
+        return flo, amp, res
+
+    ly, hy = max(y.min() - _GRID_REACH[0], -reach_mm), min(y.max() + _GRID_REACH[0], reach_mm)
+    lr, hr = max(r.min() - _GRID_REACH[1], -reach_deg), min(r.max() + _GRID_REACH[1], reach_deg)
+    gy = np.arange(ly, hy + 1e-9, _GRID_STEP[0])
+    gr = np.arange(lr, hr + 1e-9, _GRID_STEP[1])
+    cy, cr = np.meshgrid(gy, gr, indexing="ij")
+    _, _, res = project(shapes(cy, cr, width))
+    cost = (res * res).sum(axis=(-1, -2))
+    starts = _local_minima(cost, _STARTS)
+    w_sd = width_prior_cv * width
+
+    def residuals(p):
+        out = [project(shapes(p[0], p[1], p[2]))[2].ravel()[mask.ravel()]]
+        if w_sd > 0:
+            out.append(np.array([(p[2] - width) / w_sd]))
+        return np.concatenate(out)
+
+    w_lo, w_hi = WIDTH_BOUNDS if w_sd > 0 else (1 - 1e-9, 1 + 1e-9)
+    lower = np.array([-reach_mm, -reach_deg, width * w_lo])
+    upper = np.array([reach_mm, reach_deg, width * w_hi])
+    best = None
+    for i, j in starts:
+        p0 = np.clip(np.array([cy[i, j], cr[i, j], width]), lower + 1e-9, upper - 1e-9)
+        try:
+            sol = least_squares(residuals, p0, bounds=(lower, upper), x_scale="jac", max_nfev=100)
+        except (ValueError, np.linalg.LinAlgError):
+            continue
+        if best is None or sol.cost < best.cost:
+            best = sol
+    if best is None or not np.all(np.isfinite(best.x)):
+        return None
+    p = best.x
+    flo, amp, res = project(shapes(p[0], p[1], p[2]))
+    jac = best.jac
+    info = jac.T @ jac
+    if w_sd <= 0:
+        info[2, 2] = 1.0
+    cov = _inverse(info)
+    n_obs = int(mask.sum())
+    dof = n_obs - (2 * bins.size + (3 if w_sd > 0 else 2)) + (1 if w_sd > 0 else 0)
+    chi2_red = float(np.sum(res * res) / dof) if dof > 0 else math.nan
+    cov = cov * (max(1.0, chi2_red) if math.isfinite(chi2_red) else 1.0)
+    return ProfileFit(
+        center_mm=float(p[0]),
+        center_deg=float(p[1]),
+        sd_mm=float(math.sqrt(max(cov[0, 0], 0.0))),
+        sd_deg=float(math.sqrt(max(cov[1, 1], 0.0))),
+        width=float(p[2]),
+        chi2_red=chi2_red,
+        bins=bins,
+        floors=np.asarray(flo, float),
+        amplitudes=np.asarray(amp, float),
+        covariance=cov,
+        profile_cv=profile_cv,
+    )
 
 
 # -- the decision ------------------------------------------------------------------------
@@ -419,6 +695,9 @@ class CombinedObservation:
     shaft_mm : (2,) tuple of float or None
         Lateral extent of the imaged shaft in this window's heatmap
         (:func:`shaft_extent`); ``None``: not found.
+    profile : tuple of (x_mm, energy) pairs or None
+        The heatmap's energy along the shaft (:func:`shaft_profile`); ``None``: not
+        found (the window then enters the E_avg model only).
     """
 
     energy: float
@@ -428,6 +707,7 @@ class CombinedObservation:
     spread: float | None = None
     elapsed_s: float | None = None
     shaft_mm: tuple[float, float] | None = None
+    profile: tuple[tuple[float, float], ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -454,6 +734,7 @@ class CombinedState:
     iteration: int = 0
     origin: tuple[float, float] | None = None
     history: tuple[tuple[float, float, float, float], ...] = ()  # (mm, deg, E, sigma)
+    profiles: tuple[tuple[tuple[float, float], ...] | None, ...] = ()
     shaft: tuple[float, float] | None = None
     shaft_energy: float = -1.0
     signal_seen: bool = False
@@ -520,12 +801,36 @@ def _sees_signal(cfg: RestoreConfig, obs: CombinedObservation) -> bool:
     return obs.energy > cfg.signal_snr * float(obs.noise_floor)
 
 
-def combined_fit(state: CombinedState) -> RidgeFit | None:
-    """The model fitted to the state's windows (``None`` before 4 distinct poses)."""
+def _clean_profile(profile):
+    if not profile:
+        return None
+    return tuple((float(x), float(e)) for x, e in profile)
+
+
+def combined_fit(state: CombinedState) -> RidgeFit | ProfileFit | None:
+    """The model fitted to the state's windows: the per-bin model of the shaft's
+    profiles (:func:`fit_profile`) when it can be fitted, else the E_avg model
+    (:func:`fit_ridge`); ``None`` before 4 distinct poses."""
     cfg = state.config
     if not state.history:
         return None
     h = np.asarray(state.history, float)
+    fit = (
+        None
+        if cfg.combined_model == "ridge"
+        else fit_profile(
+            h[:, 0],
+            h[:, 1],
+            state.profiles,
+            width=float(cfg.width),
+            width_prior_cv=cfg.width_prior_cv,
+            profile_cv=cfg.profile_cv,
+            reach_mm=cfg.limits.max_travel_mm,
+            reach_deg=cfg.limits.max_travel_deg,
+        )
+    )
+    if fit is not None:
+        return fit
     shaft = state.shaft if state.shaft is not None else (-20.0, 20.0)
     return fit_ridge(
         h[:, 0],
@@ -586,6 +891,7 @@ def combined_step(
         iteration=state.iteration + 1,
         origin=state.origin if state.origin is not None else p,
         history=(*state.history, (p[0], p[1], float(o.energy), sigma)),
+        profiles=(*state.profiles, _clean_profile(o.profile)),
         shaft=shaft,
         shaft_energy=shaft_e,
         signal_seen=state.signal_seen or _sees_signal(cfg, o),
@@ -646,6 +952,10 @@ def combined_step(
     k = 1.0 / math.sqrt(2.0)
     offsets = [(0.0, 0.0), (ft, 0.0), (-ft, 0.0)]
     offsets += [_about_shaft(st.shaft, v) for v in (fr, -fr)]
+    # rotations about the shaft's ends: the longest lever arm, the steepest fall
+    if st.shaft is not None:
+        for end in st.shaft:
+            offsets += [(-end * math.sin(math.radians(v)), v) for v in (fr, -fr)]
     for sy in (1, -1):
         for sr in (1, -1):
             ay, ar = _about_shaft(st.shaft, sr * k * fr)
@@ -656,11 +966,16 @@ def combined_step(
     choice, score = None, -math.inf
     for dy, dr in offsets:
         x = _inside_travel(cfg, (c[0] + dy, c[1] + dr))
+        if any(dist(x, (v[0], v[1])) < REPEAT_RADIUS for v in h):
+            continue  # a pose seen: its landscape bumps do not average out by repeating
         cost = _windows(cfg, p, x)
         if used + max(cost, 1) + max(_windows(cfg, x, c), 1) > cfg.combined_positions:
             continue
-        e_pred = float(fit.predict(x[0], x[1]))
-        vy, vr = fit.variances_after(x[0], x[1], max(sig_rel * e_pred, 1e-12))
+        if isinstance(fit, ProfileFit):
+            vy, vr = fit.variances_after(x[0], x[1])
+        else:
+            e_pred = float(fit.predict(x[0], x[1]))
+            vy, vr = fit.variances_after(x[0], x[1], max(sig_rel * e_pred, 1e-12))
         gain = (now - (vy / tol[0] + vr / tol[1])) / max(cost, 1)
         if gain > score:
             choice, score = x, gain

@@ -44,7 +44,7 @@ _AXIS_DEFAULTS: dict[Axis, dict[str, float]] = {
         "min_step": 0.05,
         "max_step": 2.0,
         "flank": 1.5,
-        "peak_tolerance": 0.3,
+        "peak_tolerance": 0.25,
     },
 }
 
@@ -204,13 +204,23 @@ class RestoreConfig(Settings):
         Axis "both": the run converges when the half-width of the rotation's interval
         is below this (deg) and the translation's below ``peak_tolerance`` (mm).
     combined_positions : int
-        Axis "both": budget of windows, the final check included; when it is spent the
-        probe goes to the estimate and the run ends with status ``"budget"``.
+        Axis "both": budget of windows, the final check included; when the next window
+        would overrun it the probe goes to the estimate and the run ends with status
+        ``"budget"`` (when the estimate moves on the way, the final move can cost one
+        window more).
     pixel_mm : float or None
         Axis "both": lateral pixel size (mm) of the image, to place the imaged shaft
         (from :func:`~vibalign.energy.locate_needle`) along the probe's array; the
         simulator fills it in.  ``None``: the shaft is unknown and the model takes the
         image's full width.
+    profile_cv : float
+        Axis "both": relative standard deviation of the energy of one lateral bin of the
+        shaft's profile (a few hundred pixels of speckle and the landscape's bumps);
+        the fit inflates it by the reduced chi-square when the residuals say more.
+    combined_model : {"profile", "ridge"}
+        Axis "both": the model fitted to the windows: ``"profile"`` (the heatmap's energy
+        along the shaft, per lateral bin) or ``"ridge"`` (E_avg only, with the shaft's
+        extent as the lever arm).
     limits : SafetyLimits
     """
 
@@ -260,9 +270,11 @@ class RestoreConfig(Settings):
     rotation_probe_step: _Positive = 5.0
     rotation_flank: _Positive = 5.0
     min_step_deg: _Positive = 0.2
-    rotation_tolerance: _Positive = 1.0
+    rotation_tolerance: _Positive = 0.8
     combined_positions: Annotated[int, Field(ge=7)] = 14
     pixel_mm: _Positive | None = None
+    profile_cv: _Positive = 0.05
+    combined_model: Literal["profile", "ridge"] = "profile"
     limits: Annotated[SafetyLimits, Field(strict=False)] = Field(default_factory=SafetyLimits)
 
     @model_validator(mode="before")

@@ -39,7 +39,7 @@ from ._combined import (
     CombinedObservation,
     combined_step,
     initial_combined_state,
-    shaft_extent,
+    shaft_view,
 )
 from ._config import RestoreConfig, clip_move
 from ._controller import Observation, initial_state, step
@@ -245,10 +245,13 @@ class _CombinedControlled(_Controlled):
         spread = split_window_spread(
             batch.frames, fs=batch.fs, band=cfg.band, roi=cfg.roi, trim=cfg.trim
         )
-        found = shaft_extent(m.heatmap, pixel_mm=cfg.pixel_mm)
+        found, profile = shaft_view(m.heatmap, pixel_mm=cfg.pixel_mm)
         shaft = None if found is None else [found[0], found[1]]
+        profile = None if profile is None else [list(v) for v in profile]
         elapsed = float(self.clock() - self.t0)
-        acq.extra.update(spread=spread, elapsed_s=elapsed, position_deg=deg, shaft_mm=shaft)
+        acq.extra.update(
+            spread=spread, elapsed_s=elapsed, position_deg=deg, shaft_mm=shaft, profile=profile
+        )
         self.state, command = combined_step(
             self.state,
             CombinedObservation(
@@ -259,6 +262,7 @@ class _CombinedControlled(_Controlled):
                 spread=spread,
                 elapsed_s=elapsed,
                 shaft_mm=None if shaft is None else (shaft[0], shaft[1]),
+                profile=None if profile is None else tuple(map(tuple, profile)),
             ),
         )
         self.command = command

@@ -258,6 +258,7 @@ def _replay_combined(report: ReplayReport, cfg, energies, positions, states, rec
             report.notes.append(f"acquisition {i}: no rotation coordinate recorded, no decision")
             continue
         shaft = ex.get("shaft_mm")
+        prof = ex.get("profile")
         phase = state.phase
         state, command = combined_step(
             state,
@@ -269,6 +270,7 @@ def _replay_combined(report: ReplayReport, cfg, energies, positions, states, rec
                 spread=num(ex.get("spread")),
                 elapsed_s=num(ex.get("elapsed_s")),
                 shaft_mm=None if shaft is None else (float(shaft[0]), float(shaft[1])),
+                profile=None if not prof else tuple((float(x), float(e)) for x, e in prof),
             ),
         )
         recorded = [float(v) for v in ex.get("move_requested", (np.nan, np.nan))]
