@@ -71,8 +71,10 @@ def test_demo_quick_writes_the_report(tmp_path):
     assert "initial error" in res.output
     summary = json.loads((out / "summary.json").read_text())
     cases = {c["axis"]: c for c in summary["cases"]}
-    assert set(cases) == {"translation", "rotation"}
+    assert set(cases) == {"translation", "rotation", "both"}
     assert cases["translation"]["initial_error"] == pytest.approx(3.0)
+    assert cases["both"]["initial_error"] == pytest.approx(2.0)
+    assert cases["both"]["initial_error_deg"] == pytest.approx(-8.0)
     assert abs(cases["translation"]["final_error"]) < 1.0
     for c in cases.values():
         assert (out / c["files"]["trace"]).stat().st_size > 0

@@ -231,7 +231,7 @@ def test_translation_and_rotation_moves_change_the_truth():
     assert made.amount("translation") == pytest.approx(-1.5)
     assert w.truth()["offset_mm"] == pytest.approx(0.5)
     w.misalign(rotation_deg=5.0)
-    assert w.truth() == pytest.approx({"offset_mm": 0.0, "rotation_deg": 5.0})
+    assert w.truth() == pytest.approx({"offset_mm": 0.0, "rotation_deg": 5.0, "tilt_deg": 0.0})
     w.robot.move(ProbeMove.along("rotation", -2.0))
     assert w.truth()["rotation_deg"] == pytest.approx(3.0)
     assert w.truth()["offset_mm"] == pytest.approx(0.0, abs=1e-9)  # pivot stays put
@@ -396,3 +396,21 @@ def test_node_groups_round_the_bound_up_to_a_level():
     need = np.array([nodes_needed(s) for s in swing])
     assert np.all(got >= need) and np.all(np.isin(got, (3, 5, 10)))
     assert list(got) == [3, 3, 5, 5, 10, 10]
+
+
+def test_tilt_turns_the_plane_about_the_lateral_axis():
+    w = SimWorld.create(seed=0, preset="small", vibrating=False)
+    w.misalign(offset_mm=0.5, rotation_deg=3.0, tilt_deg=2.0)
+    t = w.truth()
+    assert t["tilt_deg"] == pytest.approx(2.0)
+    assert t["rotation_deg"] == pytest.approx(3.0)
+    assert t["offset_mm"] == pytest.approx(0.5)
+    # the tilted plane leaves the needle plane with depth: the tip is off by depth * tan
+    w.misalign(tilt_deg=2.0)
+    seen = w.needle_in_image()
+    depth = w.needle.tip[2]
+    assert abs(seen["tip_elevation_mm"]) == pytest.approx(
+        depth * math.tan(math.radians(2.0)), rel=0.02
+    )
+    with pytest.raises(InputError, match="tilt_deg"):
+        w.misalign(tilt_deg=math.nan)

@@ -373,6 +373,14 @@ def register(app: typer.Typer) -> None:
             return
         for c in summary["cases"]:
             u = c["unit"]
+            if "final_error_deg" in c:  # the combined case
+                print(
+                    f"{c['axis']:<11} initial error {c['initial_error']:+6.2f} mm, "
+                    f"{c['initial_error_deg']:+.2f} deg  ->  final {c['final_error']:+.3f} mm, "
+                    f"{c['final_error_deg']:+.3f} deg   ({c['positions']} positions, needle CNR "
+                    f"{c['cnr_before']:.1f} -> {c['cnr_after']:.1f}, {c['status']})"
+                )
+                continue
             print(
                 f"{c['axis']:<11} initial error {c['initial_error']:+6.2f} {u}  ->  final "
                 f"{c['final_error']:+.3f} {u}   ({c['positions']} positions, needle CNR "

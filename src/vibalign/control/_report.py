@@ -22,10 +22,19 @@ from ._loop import restore
 from ._plot import plot_restoration, plot_snapshots
 from ._results import Restoration
 
-__all__ = ["DEMO_CASES", "restoration_video", "run_case", "run_demo", "run_restoration"]
+__all__ = [
+    "COMBINED_DEMO",
+    "DEMO_CASES",
+    "restoration_video",
+    "run_case",
+    "run_demo",
+    "run_restoration",
+]
 
 #: (axis, initial misalignment) of the demo, as in the paper's Fig. 5.
 DEMO_CASES: tuple[tuple[Axis, float], ...] = ((Axis.TRANSLATION, 3.0), (Axis.ROTATION, 12.5))
+#: The demo's combined case (axis "both"): an offset of this many mm and deg at once.
+COMBINED_DEMO: tuple[float, float] = (2.0, -8.0)
 
 
 def run_restoration(
@@ -181,7 +190,9 @@ def run_demo(
     calibrate_first: bool = False,
     preset: str | None = None,
 ) -> dict[str, Any]:
-    """Restore the paper's two showcase misalignments in simulation; write a report.
+    """Restore the paper's two showcase misalignments and a combined one (axis "both",
+    :data:`COMBINED_DEMO`, calibrated at the needle plane first) in simulation; write a
+    report.
 
     Parameters
     ----------
@@ -212,7 +223,7 @@ def run_demo(
     if preset is None:
         preset = "small" if quick else "default"
     cases = []
-    for axis, offset in DEMO_CASES:
+    for axis, offset in (*DEMO_CASES, (Axis.BOTH, None)):
         name = axis.value
         sinks, notes = [], []
         if record:
@@ -223,15 +234,27 @@ def run_demo(
             if sink is not None:
                 sinks.append(sink)
         progress = progress_factory(name) if progress_factory else None
-        res = run_case(
-            axis,
-            offset,
-            seed=seed,
-            preset=preset,
-            sinks=sinks,
-            progress=progress,
-            calibrate_first=calibrate_first,
-        )
+        if axis is Axis.BOTH:  # its model needs the calibrated width: always calibrated
+            res = run_restoration(
+                sim_world(seed=seed, preset=preset),
+                RestoreConfig(axis=Axis.BOTH),
+                offset_mm=COMBINED_DEMO[0],
+                rotation_deg=COMBINED_DEMO[1],
+                calibrate_first=True,
+                sinks=sinks,
+                progress=progress,
+                meta={"world": "sim", "seed": seed, "preset": preset},
+            )
+        else:
+            res = run_case(
+                axis,
+                offset,
+                seed=seed,
+                preset=preset,
+                sinks=sinks,
+                progress=progress,
+                calibrate_first=calibrate_first,
+            )
         session = res.session
         files = {
             "trace": plot_restoration(session, path=out / f"{name}_trace.png").name,
@@ -247,6 +270,9 @@ def run_demo(
             except (ImportError, VibalignError, OSError, ValueError) as exc:
                 notes.append(f"video not written: {str(exc).splitlines()[0]}")
         case = res.to_dict()
+        if axis is Axis.BOTH and res.truth_before and res.truth_after:
+            case["initial_error_deg"] = float(res.truth_before["rotation_deg"])
+            case["final_error_deg"] = float(res.truth_after["rotation_deg"])
         case["files"] = files
         case["notes"] = notes
         case["trace"] = {
@@ -276,6 +302,14 @@ def _markdown(summary: dict[str, Any]) -> str:
     ]
     for c in summary["cases"]:
         u = c["unit"]
+        if "final_error_deg" in c:  # the combined case: both axes
+            lines.append(
+                f"| {c['axis']} | {c['initial_error']:+.2f} mm, {c['initial_error_deg']:+.2f} deg"
+                f" | {c['final_error']:+.3f} mm, {c['final_error_deg']:+.3f} deg | "
+                f"{c['positions']} | {c['frames']} | {c['cnr_before']:.1f} -> "
+                f"{c['cnr_after']:.1f} | {c['status']} |"
+            )
+            continue
         lines.append(
             f"| {c['axis']} | {c['initial_error']:+.2f} {u} | {c['final_error']:+.3f} {u} | "
             f"{c['positions']} | {c['frames']} | {c['cnr_before']:.1f} -> {c['cnr_after']:.1f} "

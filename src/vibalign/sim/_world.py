@@ -133,6 +133,7 @@ class SimWorld:
         seed: int = 0,
         offset_mm: float = 0.0,
         rotation_deg: float = 0.0,
+        tilt_deg: float = 0.0,
         preset: str = "default",
         vibrating: bool = True,
         frequency_hz: float = 2.0,
@@ -144,7 +145,7 @@ class SimWorld:
         Parameters
         ----------
         seed : int
-        offset_mm, rotation_deg : float
+        offset_mm, rotation_deg, tilt_deg : float
             Initial misalignment (see :meth:`misalign`).
         preset : {"default", "realistic", "small"}
             "default" = 256 x 256 px over 40 x 40 mm; "small" = 96 x 96 px over
@@ -169,7 +170,7 @@ class SimWorld:
             )
         except TypeError as exc:  # e.g. a tuple where a number is expected
             raise ConfigError(f"simulator settings: {exc}") from None
-        world.misalign(offset_mm=offset_mm, rotation_deg=rotation_deg)
+        world.misalign(offset_mm=offset_mm, rotation_deg=rotation_deg, tilt_deg=tilt_deg)
         if vibrating:
             world.vibrator.start(frequency_hz=frequency_hz, amplitude_deg=amplitude_deg)
         return world
@@ -206,25 +207,35 @@ class SimWorld:
 
         ``offset_mm``: distance of the rotation pivot from the needle plane along its
         normal (world y); ``rotation_deg``: angle of the image plane about the vertical
-        axis (positive = counter-clockwise seen from above the skin).
+        axis (positive = counter-clockwise seen from above the skin); ``tilt_deg``: angle
+        of the image plane's normal out of the horizontal (a turn about the probe's
+        lateral axis: positive = the deeper image leans towards +y).
         """
         yax = self._pose.rotation[:, 1]
         rot = math.degrees(math.atan2(-yax[0], yax[1]))
+        tilt = math.degrees(math.asin(max(-1.0, min(1.0, float(yax[2])))))
         off = float(self.pivot_world()[1] - self._drift_mm())
-        return {"offset_mm": off + 0.0, "rotation_deg": float(rot) + 0.0}
+        return {"offset_mm": off + 0.0, "rotation_deg": float(rot) + 0.0, "tilt_deg": tilt + 0.0}
 
-    def misalign(self, *, offset_mm: float = 0.0, rotation_deg: float = 0.0) -> None:
-        """Put the probe at this misalignment (turned about the pivot, then offset)."""
-        for name, v in (("offset_mm", offset_mm), ("rotation_deg", rotation_deg)):
+    def misalign(
+        self, *, offset_mm: float = 0.0, rotation_deg: float = 0.0, tilt_deg: float = 0.0
+    ) -> None:
+        """Put the probe at this misalignment: tilted about its lateral axis and turned
+        about its vertical axis through the pivot, then offset along the elevation."""
+        values = (("offset_mm", offset_mm), ("rotation_deg", rotation_deg), ("tilt_deg", tilt_deg))
+        for name, v in values:
             if not (isinstance(v, (int, float)) and math.isfinite(v)):
                 raise InputError(f"misalign: {name} must be a finite number, got {v!r}")
         rc = self.robot_config
-        if abs(offset_mm) > rc.workspace_mm or abs(rotation_deg) > rc.workspace_deg:
+        turned = math.hypot(rotation_deg, tilt_deg)
+        if abs(offset_mm) > rc.workspace_mm or turned > rc.workspace_deg:
             raise InputError(
-                f"misalign: keep |offset_mm| <= {rc.workspace_mm} and |rotation_deg| <= "
-                f"{rc.workspace_deg} (the robot workspace)"
+                f"misalign: keep |offset_mm| <= {rc.workspace_mm} and the rotation and tilt "
+                f"within {rc.workspace_deg} deg (the robot workspace)"
             )
-        rot = Pose.from_rotvec((0, 0, 0), (0.0, 0.0, float(rotation_deg))).rotation
+        rz = Pose.from_rotvec((0, 0, 0), (0.0, 0.0, float(rotation_deg))).rotation
+        rx = Pose.from_rotvec((0, 0, 0), (float(tilt_deg), 0.0, 0.0)).rotation
+        rot = rz @ rx
         pivot = np.asarray(rc.pivot_mm, float)
         pivot_world = pivot + np.array([0.0, float(offset_mm) + self._drift_mm(), 0.0])
         self._pose = Pose(pivot_world - rot @ pivot, rot)
