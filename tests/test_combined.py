@@ -166,3 +166,24 @@ def test_fit_profile_recovers_drawn_centres_from_noisy_profiles():
     err = np.array(errors)
     assert np.sum((err[:, 0] < 0.1) & (err[:, 1] < 0.5)) >= 9
     assert fit_profile(y[:3], r[:3], profiles[:3], width=1.4) is None  # too few poses
+
+
+@pytest.mark.slow
+def test_combined_restore_on_drawn_small_worlds_brings_the_translation_back():
+    """Closed loop, small preset (its shaft lies under the probe's centre line, the hard
+    case for the rotation: only the translation is held to a tolerance here)."""
+    rng = np.random.default_rng(2024)
+    ok_mm = better_deg = 0
+    n = 5
+    for _ in range(n):
+        d, th = rng.uniform(-2.5, 2.5), rng.uniform(-10, 10)
+        w = sim_world(seed=int(rng.integers(1, 10**6)), preset="small",
+                      insertion_angle_deg=float(rng.uniform(25, 45)))  # fmt: skip
+        w.sim.misalign(offset_mm=d, rotation_deg=th)
+        s = restore(w.robot, w.source, w.vibrator, _small_config(w), keep_frames=False,
+                    **w.restore_kwargs())  # fmt: skip
+        assert s.status in ("converged", "budget") and len(s) <= 16
+        t = w.truth()
+        ok_mm += abs(t["offset_mm"]) < 0.35
+        better_deg += abs(t["rotation_deg"]) < max(abs(th), 2.0)
+    assert ok_mm >= 4 and better_deg >= 3
