@@ -9,6 +9,17 @@ recorded session.
 
 from ..energy import noise_floor  # moved to the energy layer; kept here for old imports
 from ._calibrate import CalibrationResult, attenuation_model, calibrate, fit_attenuation
+from ._combined import (
+    CombinedCommand,
+    CombinedObservation,
+    CombinedState,
+    ProfileFit,
+    RidgeFit,
+    combined_step,
+    fit_profile,
+    fit_ridge,
+    initial_combined_state,
+)
 from ._config import STRATEGIES, RestoreConfig, SafetyLimits, clip_move
 from ._controller import (
     Command,
@@ -30,13 +41,18 @@ from ._replay import ReplayReport, replay_session
 __all__ = [
     "STRATEGIES",
     "CalibrationResult",
+    "CombinedCommand",
+    "CombinedObservation",
+    "CombinedState",
     "Command",
     "ControllerState",
     "Observation",
     "PeakFit",
     "Phase",
+    "ProfileFit",
     "ReplayReport",
     "RestoreConfig",
+    "RidgeFit",
     "SafetyLimits",
     "attenuation_model",
     "attenuation_peak",
@@ -44,11 +60,15 @@ __all__ = [
     "calibrate",
     "center_variance_after",
     "clip_move",
+    "combined_step",
     "energy_sigma",
     "fit_attenuation",
     "fit_peak",
+    "fit_profile",
+    "fit_ridge",
     "flank_center",
     "global_peak",
+    "initial_combined_state",
     "initial_state",
     "measure_settings",
     "noise_floor",
