@@ -3,16 +3,18 @@
 The combined restoration (axis "both") moves the elevation offset and the rotation about
 the vertical axis; a tilt turns the image plane about the probe's lateral axis, which
 neither can undo: the deeper part of the image leaves the needle plane by
-``depth * tan(tilt)``.  The best the two axes can do is to put the plane through the
-shaft at its middle depth, leaving the imaged shaft's ends ``(depth span / 2) tan(tilt)``
-off the plane.
+``depth * tan(tilt)``.  A straight shaft inclined in depth can still lie in a tilted
+plane: along the shaft the tilt's elevation grows linearly with the lateral position, as
+a turn about the vertical axis does, so a compensating rotation (about ``tan(insertion
+angle) * tilt``) puts the whole shaft back in the plane; the rotation "error" then
+measures that compensation, and what matters is how far the imaged shaft stays off the
+plane.
 
 For each tilt in ``--tilts`` the same ``--trials`` drawn trials of the combined benchmark
 (``vibalign.control._benchmark.combined_specs``, default preset) start at their drawn
 offset and rotation *and* the tilt; after the restoration, the simulator's truth gives
 the rotation error, the largest distance of the imaged shaft from the image plane
-(``needle_in_image()["max_elevation_mm"]``), the least a two-axis pose can leave
-(the shaft's depth span at that tilt) and the needle's B-mode CNR.  Writes
+(``needle_in_image()["max_elevation_mm"]``) and the needle's B-mode CNR.  Writes
 ``benchmarks/results/tilt.json`` and prints a table::
 
     PYTHONPATH=src .venv/bin/python benchmarks/bench_tilt.py --trials 4 --workers 2
@@ -22,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from pathlib import Path
 
@@ -39,8 +40,6 @@ def run_one(spec: dict, config: dict, tilt: float) -> dict:
                 keep_frames=False, **w.restore_kwargs())  # fmt: skip
     truth = w.truth()
     seen = w.sim.needle_in_image()
-    line = seen["line_mm"]
-    span = abs(line[1][1] - line[0][1]) if line else math.nan  # depth span of the shaft
     return {
         "id": spec["id"],
         "tilt_deg": tilt,
@@ -48,7 +47,6 @@ def run_one(spec: dict, config: dict, tilt: float) -> dict:
         "final_deg": truth["rotation_deg"],
         "final_tilt_deg": truth["tilt_deg"],
         "max_elevation_mm": seen["max_elevation_mm"],
-        "least_elevation_mm": 0.5 * span * math.tan(math.radians(abs(tilt))),
         "cnr_after": float(w.sim.needle_cnr()),
         "positions": len(s),
         "status": str(s.status),
@@ -86,7 +84,6 @@ def main() -> None:
                 "rotation_worst_deg": float(np.max([abs(r["final_deg"]) for r in rs])),
                 "max_elevation_mean_mm": float(np.mean([r["max_elevation_mm"] for r in rs])),
                 "max_elevation_worst_mm": float(np.max([r["max_elevation_mm"] for r in rs])),
-                "least_elevation_mean_mm": float(np.mean([r["least_elevation_mm"] for r in rs])),
                 "cnr_mean": float(np.mean([r["cnr_after"] for r in rs])),
                 "positions_mean": float(np.mean([r["positions"] for r in rs])),
             }
@@ -100,13 +97,12 @@ def main() -> None:
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=1), encoding="utf-8")
-    print("tilt | rotation mean/worst (deg) | shaft off plane mean/worst (mm) | least possible"
-          " (mm) | CNR | positions")  # fmt: skip
+    print("tilt | rotation mean/worst (deg) | shaft off plane mean/worst (mm) | CNR | positions")
     for r in table:
         print(
             f"{r['tilt_deg']:4.1f} | {r['rotation_mean_deg']:.2f} / {r['rotation_worst_deg']:.2f}"
             f" | {r['max_elevation_mean_mm']:.2f} / {r['max_elevation_worst_mm']:.2f} | "
-            f"{r['least_elevation_mean_mm']:.2f} | {r['cnr_mean']:.1f} | {r['positions_mean']:.1f}"
+            f"{r['cnr_mean']:.1f} | {r['positions_mean']:.1f}"
         )
     print(f"wrote {args.out} ({out['wall_s']:.0f} s)")
 
