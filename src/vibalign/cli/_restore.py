@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -87,10 +88,17 @@ def register(app: typer.Typer) -> None:
     def restore_cmd(
         world: Annotated[str, typer.Option("--world", help="sim, ur or ros.")] = "sim",
         axis: Annotated[
-            str, typer.Option("--axis", help="translation (mm) or rotation (deg).")
+            str,
+            typer.Option(
+                "--axis", help="translation (mm), rotation (deg) or both (an unknown combination)."
+            ),
         ] = "translation",
         config: Annotated[
             Path | None, typer.Option("--config", help="TOML from vibalign calibrate.")
+        ] = None,
+        pixel_mm: Annotated[
+            float | None,
+            typer.Option("--pixel-mm", help="--axis both on a rig: lateral pixel size (mm)."),
         ] = None,
         record: Annotated[
             Path | None, typer.Option("--record", help="Write the session (HDF5).")
@@ -160,6 +168,8 @@ def register(app: typer.Typer) -> None:
             cfg = cfg.replace(strategy=strategy)
         if metric:
             cfg = cfg.replace(metric=metric)
+        if pixel_mm is not None:
+            cfg = cfg.replace(pixel_mm=pixel_mm)
         if world != "sim" and (offset_mm or rotation_deg):
             raise fail("--offset-mm / --rotation-deg only apply to --world sim")
         if dry_run and world != "ur":
@@ -225,9 +235,11 @@ def register(app: typer.Typer) -> None:
         else:
             print(f"{session.status}: {session.message}")
             if before is not None:
-                key = cfg.axis.truth_key
-                print(f"true misalignment: {before[key]:+.3f} -> {after[key]:+.3f} {cfg.axis.unit}")
-        if session.status != "converged":
+                for one in cfg.axis.single:
+                    key = one.truth_key
+                    print(f"true misalignment: {before[key]:+.3f} -> {after[key]:+.3f} {one.unit}")
+        ended = ("converged", "budget") if cfg.axis.value == "both" else ("converged",)
+        if session.status not in ended:
             raise typer.Exit(1)
 
     @app.command("calibrate")
@@ -238,7 +250,12 @@ def register(app: typer.Typer) -> None:
         ),
         world: Annotated[str, typer.Option("--world", help="sim, ur or ros.")] = "sim",
         axis: Annotated[
-            str, typer.Option("--axis", help="translation (mm) or rotation (deg).")
+            str,
+            typer.Option(
+                "--axis",
+                help="translation (mm), rotation (deg) or both (the translation sweep, into an "
+                "axis-both config).",
+            ),
         ] = "translation",
         seed: Annotated[int, typer.Option("--seed", help="Sim: tissue / noise seed.")] = 0,
         preset: Annotated[
@@ -289,6 +306,9 @@ def register(app: typer.Typer) -> None:
                 config=RestoreConfig(axis=axis, metric=metric),
                 sleep=w.sleep,
             )
+            if result.config.axis.value == "both" and w.sim is not None:
+                pixel = float(w.sim.imaging.pixel_mm[1])  # the image's columns, mm
+                result = dataclasses.replace(result, config=result.config.replace(pixel_mm=pixel))
         fit = result.fit
         result.config.to_toml(
             output,
@@ -353,6 +373,14 @@ def register(app: typer.Typer) -> None:
             return
         for c in summary["cases"]:
             u = c["unit"]
+            if "final_error_deg" in c:  # the combined case
+                print(
+                    f"{c['axis']:<11} initial error {c['initial_error']:+6.2f} mm, "
+                    f"{c['initial_error_deg']:+.2f} deg  ->  final {c['final_error']:+.3f} mm, "
+                    f"{c['final_error_deg']:+.3f} deg   ({c['positions']} positions, needle CNR "
+                    f"{c['cnr_before']:.1f} -> {c['cnr_after']:.1f}, {c['status']})"
+                )
+                continue
             print(
                 f"{c['axis']:<11} initial error {c['initial_error']:+6.2f} {u}  ->  final "
                 f"{c['final_error']:+.3f} {u}   ({c['positions']} positions, needle CNR "
@@ -424,3 +452,59 @@ def register(app: typer.Typer) -> None:
         else:
             print(format_table(result))
             print(f"results: {out}")
+
+    @bench.command("combined")
+    @user_errors
+    def bench_combined(
+        trials: Annotated[int, typer.Option("--trials", help="Drawn trials.")] = 10,
+        workers: Annotated[int, typer.Option("--workers", help="Parallel processes.")] = 1,
+        preset: Annotated[
+            str, typer.Option("--preset", help="Simulator preset: default or realistic.")
+        ] = "default",
+        seed: Annotated[int, typer.Option("--seed", help="Seed of the trial draw.")] = 0,
+        baselines: Annotated[
+            bool,
+            typer.Option(
+                "--baselines/--no-baselines",
+                help="Also run sequential translation-then-rotation and alternating "
+                "coordinate search on the same trials.",
+            ),
+        ] = True,
+        out: Annotated[Path, typer.Option("--out", help="Result JSON.")] = Path(
+            "benchmarks/results/combined.json"
+        ),
+        json_out: Annotated[bool, typer.Option("--json", help="Print the summary JSON.")] = False,
+        scheduler: Annotated[
+            str | None,
+            typer.Option("--scheduler", help="Dask: 'local' or tcp://HOST:PORT (vibalign[dask])."),
+        ] = None,
+    ) -> None:
+        """Unknown combined offsets (|d| <= 3 mm, |theta| <= 12.5 deg) in simulation."""
+        from ..control._benchmark import run_combined_benchmark
+
+        result = run_combined_benchmark(
+            trials=trials,
+            workers=workers,
+            preset=preset,
+            seed=seed,
+            baselines=baselines,
+            out=out,
+            log=None if json_out else (lambda m: print(m, file=sys.stderr)),
+            scheduler=scheduler,
+        )
+        keys = ("translation", "rotation", "positions_mean", "trials", "baselines")
+        summary = {k: result[k] for k in keys}
+        if json_out:
+            echo_json(summary)
+            return
+        print(f"combined restoration (SIMULATION, preset {preset}, seed {seed})")
+        rows = [("axis both", summary), *result["baselines"].items()]
+        print(f"{'method':<12} {'mm mean/std/worst':>22} {'deg mean/std/worst':>22} positions")
+        for name, s in rows:
+            t, r = s["translation"], s["rotation"]
+            print(
+                f"{name:<12} {t['mean_mm']:6.3f} {t['std_mm']:6.3f} {t['worst_mm']:6.3f}   "
+                f"{r['mean_deg']:6.3f} {r['std_deg']:6.3f} {r['worst_deg']:6.3f}   "
+                f"{s['positions_mean']:.1f}"
+            )
+        print(f"results: {out}")
