@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from vibalign import InputError
-from vibalign.energy import StreamingEnergy, bandpass_energy
+from vibalign.energy import StreamingEnergy, _streaming, bandpass_energy
 
 
 def _frames(n, shape=(3, 4), *, fs=30.0, seed=0, dtype=np.float64, offset=500.0):
@@ -37,6 +37,29 @@ def test_streamed_equals_one_shot_at_every_push(dtype, window, band):
             assert _rel(s.heatmap, ref) <= 1e-6
             assert s.metric == pytest.approx(float(ref.mean()), rel=1e-6)  # cached heatmap
             assert s.start == i + 1 - window
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32, np.uint8, np.uint16])
+def test_blocks_and_axpy_chunks_split_the_image_exactly(monkeypatch, dtype):
+    # blocks and BLAS chunks that do not divide the 7 x 9 image, and a band of 3 bins
+    monkeypatch.setattr(_streaming, "_PUSH_BLOCK", 10)
+    monkeypatch.setattr(_streaming, "_AXPY_CHUNK", 4)
+    x = _frames(100, shape=(7, 9), dtype=dtype)
+    s = StreamingEnergy((7, 9), fs=30.0, window=40, band=(1.0, 3.0))
+    for i, frame in enumerate(x, start=1):
+        s.push(frame)
+        if i >= 40 and i % 7 == 0:
+            ref = bandpass_energy(x[i - 40 : i], fs=30.0, band=(1.0, 3.0))
+            assert _rel(s.heatmap, ref) <= 1e-6, i
+
+
+def test_image_larger_than_one_push_block():
+    shape = (190, 190)  # 36 100 pixels: more than one _PUSH_BLOCK and many BLAS chunks
+    assert shape[0] * shape[1] > _streaming._PUSH_BLOCK
+    x = _frames(75, shape=shape, dtype=np.uint8, seed=4)
+    s = StreamingEnergy(shape, fs=30.0, window=60).extend(x)
+    np.testing.assert_allclose(s.heatmap, bandpass_energy(x[-60:], fs=30.0), rtol=1e-9)
+    assert s.metric == pytest.approx(float(bandpass_energy(x[-60:], fs=30.0).mean()), rel=1e-9)
 
 
 def test_inclusive_edges_follow_bandpass_energy():

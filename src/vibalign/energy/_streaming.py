@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
+from scipy.linalg import blas
 
 from .._errors import InputError
 from ._core import (
@@ -19,10 +18,15 @@ from ._core import (
     validate_shape,
 )
 
-# Pixels per block of a push: the float64 difference and product (2 x 256 kB) stay in the
-# cache (measured with benchmarks/bench_energy.py at 480 x 640: 8192-65536 all beat one
-# block; 32768 was the fastest).
+# Pixels per block of a push: the block's float64 frame difference (256 kB) stays in the
+# L2 cache between its conversion and its use (measured at 480 x 640: 20480-61440 were
+# equally fast, 8192-10000 slower from the per-call overhead).
 _PUSH_BLOCK = 32768
+# Elements per BLAS axpy call.  OpenBLAS splits an axpy of more than 10 000 elements over
+# threads, which is much slower on a loaded machine; 8192 keeps every call single-threaded.
+_AXPY_CHUNK = 8192
+# Exact integer difference of two frames of an unsigned ring dtype (no float rounding).
+_INT_DIFF = {np.dtype(np.uint8): np.int16, np.dtype(np.uint16): np.int32}
 
 __all__ = ["StreamingEnergy"]
 
@@ -117,7 +121,8 @@ class StreamingEnergy:
         self._re = np.zeros((k, n_pix))
         self._im = np.zeros((k, n_pix))
         self._diff = np.empty(min(n_pix, _PUSH_BLOCK))  # scratch buffers of push()
-        self._tmp = np.empty(min(n_pix, _PUSH_BLOCK))
+        self._int_diff: np.ndarray | None = None
+        self._finite = np.empty(n_pix, dtype=bool)
         self._heat: np.ndarray | None = None
 
     @property
@@ -159,25 +164,44 @@ class StreamingEnergy:
         slot = self.count % self.window
         flat = x.reshape(-1)
         old = self._ring[slot].reshape(-1)
-        # NaN/inf in the frame make the sum non-finite: one cheap pass, state still intact
-        if np.issubdtype(x.dtype, np.floating) and not math.isfinite(np.add.reduce(flat)):
-            if not np.isfinite(flat).all():
+        # NaN/inf would poison the state: check before anything changes
+        if np.issubdtype(x.dtype, np.floating):
+            np.isfinite(flat, out=self._finite)
+            if not self._finite.all():
                 raise InputError("frame contains non-finite values (NaN or inf); clean it first")
-        coef = [(i, self._cos[i, slot], self._sin[i, slot]) for i in range(self._bins.size)]
-        # in cache-sized blocks: the frame difference and its products never leave the cache
-        step = _PUSH_BLOCK
+        int_diff = _INT_DIFF.get(self._ring.dtype) if np.issubdtype(x.dtype, np.integer) else None
+        if int_diff is not None and (
+            self._int_diff is None or self._int_diff.dtype != int_diff
+        ):
+            self._int_diff = np.empty(self._diff.size, dtype=int_diff)
+        # Y_k += d * e^{-i 2 pi k slot / N} as BLAS axpy (fused multiply-add: one pass over
+        # each state array, which is what a push costs -- 2 x 2.4 MB read and written at
+        # 480 x 640, mostly from main memory); numpy would need a product temporary and
+        # an in-place add, two passes
+        coef = [
+            (self._re[i], self._cos[i, slot], self._im[i], -self._sin[i, slot])
+            for i in range(self._bins.size)
+        ]
+        axpy, diff, step, chunk = blas.daxpy, self._diff, _PUSH_BLOCK, _AXPY_CHUNK
         for a in range(0, flat.size, step):
             b = min(a + step, flat.size)
-            diff, tmp = self._diff[: b - a], self._tmp[: b - a]
-            np.subtract(flat[a:b], old[a:b], out=diff, dtype=np.float64)
-            old[a:b] = flat[a:b]  # the ring slot takes the new frame
-            for i, c, s in coef:
-                if c:
-                    np.multiply(diff, c, out=tmp)
-                    self._re[i, a:b] += tmp
-                if s:
-                    np.multiply(diff, s, out=tmp)
-                    self._im[i, a:b] -= tmp
+            new_b, old_b = flat[a:b], old[a:b]
+            d = diff[: b - a]
+            if int_diff is not None:
+                # integer subtraction, then one conversion: cheaper than a casting subtract
+                di = self._int_diff[: b - a]
+                np.subtract(new_b, old_b, out=di, dtype=int_diff)
+                np.copyto(d, di)
+            else:
+                np.subtract(new_b, old_b, out=d, dtype=np.float64)  # exact for float32 frames
+            old_b[...] = new_b  # the ring slot takes the new frame
+            for re, c, im, s in coef:
+                for o in range(0, b - a, chunk):
+                    m = min(chunk, b - a - o)
+                    if c:
+                        axpy(diff, re, m, c, o, 1, a + o)
+                    if s:
+                        axpy(diff, im, m, s, o, 1, a + o)
         self.count += 1
         self._since_sync += 1
         self._heat = None
