@@ -11,15 +11,22 @@ Writes ``benchmarks/results/energy.json`` and prints a table.  Timings are media
 ``--repeats`` runs; on a shared machine run it when the load is low (``uptime``).
 
     python benchmarks/bench_energy.py [--repeats 5] [--no-crossover] [--device cuda]
+                                      [--stream-baseline OLD_STREAMING_PY]
 
 ``--device cuda`` adds the CuPy path of ``bandpass_energy(device="cuda")`` (frames copied
 to the GPU in their own dtype, heatmap copied back, both included), side by side with the
 CPU's fast method in the same run.
+
+``--stream-baseline`` loads another version of ``vibalign/energy/_streaming.py`` (e.g.
+``git show main:src/vibalign/energy/_streaming.py > /tmp/old_streaming.py``) and times its
+``StreamingEnergy.push`` interleaved with the current one on the same frames (ratio = median
+of the per-push ratios, so a load change hits both).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import platform
@@ -160,6 +167,42 @@ def bench_stream(dtype, repeats: int, pushes: int = 240) -> dict:
     }
 
 
+def _load_streaming(path: str):
+    """Import a ``_streaming.py`` file as a module of ``vibalign.energy`` (relative imports)."""
+    spec = importlib.util.spec_from_file_location("vibalign.energy._streaming_baseline", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def bench_stream_vs_baseline(path: str, dtype, pushes: int = 600) -> dict:
+    """Per-push time of the current and a baseline StreamingEnergy, interleaved push by push."""
+    base_cls = _load_streaming(path).StreamingEnergy
+    x = _frames(dtype, t=T + 120, seed=3)  # 120 distinct frames after the fill, reused
+    new = StreamingEnergy((H, W), fs=FS, window=T, band=BAND, resync_every=10**9)
+    old = base_cls((H, W), fs=FS, window=T, band=BAND, resync_every=10**9)
+    new.extend(x[:T])
+    old.extend(x[:T])
+    pairs = []
+    for i in range(pushes):
+        f = x[T + i % 120]
+        t0 = time.perf_counter()
+        old.push(f)
+        t1 = time.perf_counter()
+        new.push(f)
+        t2 = time.perf_counter()
+        pairs.append((t1 - t0, t2 - t1))
+    pa = np.array(pairs)
+    return {
+        "dtype": np.dtype(dtype).name,
+        "pushes": pushes,
+        "baseline_ms": 1e3 * float(np.median(pa[:, 0])),
+        "current_ms": 1e3 * float(np.median(pa[:, 1])),
+        "current_vs_baseline": float(np.median(pa[:, 1] / pa[:, 0])),
+        "max_rel_diff": float(np.max(np.abs(new.heatmap - old.heatmap) / old.heatmap)),
+    }
+
+
 def bench_device(device: str, repeats: int) -> list[dict]:
     """``bandpass_energy(device=...)`` next to the CPU fast method, interleaved."""
     rows = []
@@ -211,6 +254,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--no-crossover", action="store_true")
     ap.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    ap.add_argument("--stream-baseline", metavar="PATH", help="another _streaming.py to compare")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "energy.json"))
     args = ap.parse_args()
 
@@ -220,6 +264,11 @@ def main() -> None:
     vib_stream = [bench_vibration_stream(m) for m in ("tracked", "lockin")]
     cross = [] if args.no_crossover else bench_crossover(args.repeats)
     dev = bench_device(args.device, args.repeats) if args.device != "cpu" else []
+    vs_base = []
+    if args.stream_baseline:
+        vs_base = [
+            bench_stream_vs_baseline(args.stream_baseline, d) for d in (np.uint8, np.float32)
+        ]
     result = {
         "shape": [T, H, W],
         "fs": FS,
@@ -231,6 +280,7 @@ def main() -> None:
         "vibration_streaming": vib_stream,
         "crossover": cross,
         "device": dev,
+        "streaming_vs_baseline": vs_base,
         "machine": {
             "cpus": os.cpu_count(),
             "platform": platform.platform(),
@@ -294,6 +344,12 @@ def main() -> None:
         print(
             f"{r['device']} {r['dtype']:8} cpu {r['cpu_ms']:6.1f}ms device {r['device_ms']:6.1f}ms "
             f"cpu/device {r['cpu_vs_device']:5.2f}x  max rel diff {r['max_rel_diff_vs_cpu']:.1e}"
+        )
+    for r in vs_base:
+        print(
+            f"push {r['dtype']:8} baseline {r['baseline_ms']:5.2f}ms "
+            f"current {r['current_ms']:5.2f}ms current/baseline {r['current_vs_baseline']:4.2f}x "
+            f"(median of {r['pushes']} interleaved pairs)  max rel diff {r['max_rel_diff']:.1e}"
         )
     print(f"wrote {out}")
 

@@ -149,4 +149,11 @@ def test_bad_shape_and_frames():
         s.push(np.zeros((4, 3)))
     with pytest.raises(InputError, match="non-finite"):
         s.push(np.full((3, 4), np.nan))
+    for bad in (np.inf, -np.inf, np.nan):
+        frame = np.ones((3, 4), dtype=np.float32)
+        frame[1, 2] = bad
+        with pytest.raises(InputError, match="non-finite"):
+            s.push(frame)
     assert s.count == 0
+    s.push(np.full((3, 4), np.finfo(np.float32).max, dtype=np.float32))  # huge is finite
+    assert s.count == 1
