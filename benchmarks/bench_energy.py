@@ -19,8 +19,8 @@ CPU's fast method in the same run.
 
 ``--stream-baseline`` loads another version of ``vibalign/energy/_streaming.py`` (e.g.
 ``git show main:src/vibalign/energy/_streaming.py > /tmp/old_streaming.py``) and times its
-``StreamingEnergy.push`` interleaved with the current one on the same frames (ratio = median
-of the per-push ratios, so a load change hits both).
+``StreamingEnergy.push`` beside the current one on the same frames, in alternating runs of
+40 pushes (ratio = median of the ratios of adjacent runs, so a load change hits both).
 """
 
 from __future__ import annotations
@@ -175,27 +175,33 @@ def _load_streaming(path: str):
     return mod
 
 
-def bench_stream_vs_baseline(path: str, dtype, pushes: int = 600) -> dict:
-    """Per-push time of the current and a baseline StreamingEnergy, interleaved push by push."""
+def bench_stream_vs_baseline(path: str, dtype, rounds: int = 15, run: int = 40) -> dict:
+    """Per-push time of the current and a baseline StreamingEnergy, side by side.
+
+    They alternate in runs of ``run`` pushes (a live view pushes one stream at a time, so
+    each keeps its own state in the cache during its run); the ratio is the median of the
+    ratios of adjacent runs, so a load change hits both.
+    """
     base_cls = _load_streaming(path).StreamingEnergy
     x = _frames(dtype, t=T + 120, seed=3)  # 120 distinct frames after the fill, reused
     new = StreamingEnergy((H, W), fs=FS, window=T, band=BAND, resync_every=10**9)
     old = base_cls((H, W), fs=FS, window=T, band=BAND, resync_every=10**9)
     new.extend(x[:T])
     old.extend(x[:T])
-    pairs = []
-    for i in range(pushes):
-        f = x[T + i % 120]
-        t0 = time.perf_counter()
-        old.push(f)
-        t1 = time.perf_counter()
-        new.push(f)
-        t2 = time.perf_counter()
-        pairs.append((t1 - t0, t2 - t1))
+    pairs, k = [], 0
+    for _ in range(rounds):
+        times = []
+        for s in (old, new):
+            t0 = time.perf_counter()
+            for i in range(k, k + run):
+                s.push(x[T + i % 120])
+            times.append((time.perf_counter() - t0) / run)
+        k += run
+        pairs.append(times)
     pa = np.array(pairs)
     return {
         "dtype": np.dtype(dtype).name,
-        "pushes": pushes,
+        "pushes": rounds * run,
         "baseline_ms": 1e3 * float(np.median(pa[:, 0])),
         "current_ms": 1e3 * float(np.median(pa[:, 1])),
         "current_vs_baseline": float(np.median(pa[:, 1] / pa[:, 0])),
@@ -349,7 +355,7 @@ def main() -> None:
         print(
             f"push {r['dtype']:8} baseline {r['baseline_ms']:5.2f}ms "
             f"current {r['current_ms']:5.2f}ms current/baseline {r['current_vs_baseline']:4.2f}x "
-            f"(median of {r['pushes']} interleaved pairs)  max rel diff {r['max_rel_diff']:.1e}"
+            f"({r['pushes']} pushes each, alternating runs)  max rel diff {r['max_rel_diff']:.1e}"
         )
     print(f"wrote {out}")
 
