@@ -179,8 +179,8 @@ class StreamingEnergy:
             self._int_diff = np.empty(self._diff.size, dtype=int_diff)
         # Y_k += d * e^{-i 2 pi k slot / N} as BLAS axpy: a fused multiply-add in one call,
         # where numpy needs a product temporary and a second pass (at 480 x 640 the two
-        # updates took 0.18 ms against 0.44 ms).  What remains is mostly memory traffic:
-        # the two float64 state arrays (2 x 2.4 MB) are read and written once per push.
+        # updates took 0.33 ms against 0.60 ms, in blocks of 8192).  What remains is mostly
+        # memory traffic: the two float64 state arrays (2 x 2.4 MB), read and written once.
         coef = [
             (self._re[i], self._cos[i, slot], self._im[i], -self._sin[i, slot])
             for i in range(self._bins.size)
