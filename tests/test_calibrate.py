@@ -87,3 +87,68 @@ def test_calibrate_rotation_and_vibrator_handling():
     assert result.fit["width"] == pytest.approx(6.0, rel=0.15)
     assert world.vibrator.starts == 1 and world.vibrator.stops == 1
     assert result.summary()["axis"] == "rotation"
+
+
+class _ShortWindowNoise(AnalyticWorld):
+    """Window-to-window noise that falls with the window's length (a rig whose
+    disturbances average out over longer windows)."""
+
+    def __init__(self, *args, noise_by_frames, **kw):
+        super().__init__(*args, **kw)
+        self.noise_by_frames = noise_by_frames
+
+    def frames(self, n):
+        self.energy_noise = self.noise_by_frames(n)
+        return super().frames(n)
+
+
+def test_calibrate_lengthens_the_window_only_while_windows_do_not_repeat():
+    def noise(n):
+        return 0.3 if n < 120 else 0.02
+
+    rigs = [
+        _ShortWindowNoise(gaussian(1.5), noise_by_frames=noise, seed=s) for s in range(2)
+    ]
+    long = calibrate(rigs[0].robot, rigs[0].source, rigs[0].vibrator, sleep=lambda s: None)
+    assert long.config.window_frames == 120
+    assert long.config.repeat_cv < 0.1  # measured at the window it chose
+    capped = calibrate(
+        rigs[1].robot,
+        rigs[1].source,
+        rigs[1].vibrator,
+        sleep=lambda s: None,
+        config=RestoreConfig(max_window_frames=100),
+    )
+    assert capped.config.window_frames == 60  # not beyond max_window_frames
+    assert capped.config.repeat_cv > 0.15
+    quiet = AnalyticWorld(gaussian(1.5), energy_noise=0.01, seed=3)
+    kept = calibrate(quiet.robot, quiet.source, quiet.vibrator, sleep=lambda s: None)
+    assert kept.config.window_frames == 60
+
+
+def test_calibrate_averages_windows_per_offset_and_pools_their_spread():
+    world = AnalyticWorld(gaussian(1.5, floor=0.3), energy_noise=0.1, seed=11)
+    res = calibrate(
+        world.robot, world.source, world.vibrator, sleep=lambda s: None, windows_per_offset=4
+    )
+    assert res.offset_windows.shape == (9, 4)
+    np.testing.assert_allclose(res.energies, res.offset_windows.mean(axis=1))
+    # the pooled repeatability (6 + 9 x 4 windows) is close to the true 10 %
+    assert 0.07 < res.config.repeat_cv < 0.13
+    assert res.summary()["offset_windows"][0] == list(res.offset_windows[0])
+    with pytest.raises(InputError, match="windows_per_offset"):
+        calibrate(world.robot, world.source, world.vibrator, windows_per_offset=0)
+
+
+def test_several_windows_per_offset_give_a_truer_width_under_noise():
+    # drawn calibrations under 15 % window noise: the width of 3-window means is nearer
+    # the truth than that of single windows, in most draws
+    errs = {1: [], 3: []}
+    for seed in np.random.default_rng(2026).integers(0, 10_000, 12):
+        for k in errs:
+            w = AnalyticWorld(gaussian(1.5, floor=0.3), energy_noise=0.15, seed=int(seed))
+            r = calibrate(w.robot, w.source, w.vibrator, sleep=lambda s: None,
+                          windows_per_offset=k, config=RestoreConfig(max_repeat_cv=1.0))  # fmt: skip
+            errs[k].append(abs(r.fit["width"] - 1.5))
+    assert np.median(errs[3]) < np.median(errs[1])
+    assert np.mean(errs[3]) < 0.8 * np.mean(errs[1])

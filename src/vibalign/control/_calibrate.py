@@ -19,19 +19,28 @@ from ._loop import axis_position, measure_settings
 
 __all__ = ["CalibrationResult", "attenuation_model", "calibrate", "fit_attenuation"]
 
+#: Windows measured at every calibration offset (``calibrate(windows_per_offset=...)``).
+#: Under the realistic preset's 11-18 % window-to-window CV one window per offset put the
+#: fitted width at 2-3x the noise-free one (docs/results.md); the mean of several, taken
+#: in sweeps of alternating direction (so that slow drift and breathing average out over
+#: the sweep instead of tilting it), brings it back.
+WINDOWS_PER_OFFSET = 3
+
 _DEFAULT_OFFSETS = {
     Axis.TRANSLATION: (-3.0, -2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0, 3.0),
     Axis.ROTATION: (-12.5, -7.5, -5.0, -2.5, 0.0, 2.5, 5.0, 7.5, 12.5),
 }
 
 
-def fit_attenuation(offsets, energies) -> dict[str, float]:
+def fit_attenuation(offsets, energies, sigma=None) -> dict[str, float]:
     """Fit :func:`attenuation_model` to measured energies (scipy.optimize.curve_fit).
 
     Parameters
     ----------
     offsets, energies : (N,) array_like
         N >= 4 positions and their E_avg.
+    sigma : (N,) array_like or None
+        Standard deviation of each energy (weights of the fit); ``None``: equal.
 
     Returns
     -------
@@ -53,7 +62,9 @@ def fit_attenuation(offsets, energies) -> dict[str, float]:
     hi = [np.inf, np.inf, float(x.max()) + span, 4 * span]
     p0[0] = min(max(p0[0], lo[0]), 1e300)
     try:
-        popt, _ = curve_fit(attenuation_model, x, y, p0=p0, bounds=(lo, hi), maxfev=10000)
+        popt, _ = curve_fit(
+            attenuation_model, x, y, p0=p0, bounds=(lo, hi), maxfev=10000, sigma=sigma
+        )
     except (RuntimeError, ValueError) as exc:
         raise InputError(f"fit_attenuation: the attenuation curve did not fit ({exc})") from None
     rms = float(np.sqrt(np.mean((attenuation_model(x, *popt) - y) ** 2)))
@@ -76,10 +87,13 @@ class CalibrationResult:
         ``kp``, ``e_max`` and ``threshold`` set from the measurements.
     offsets, energies : (N,) ndarray
         Measured sweep (offsets from the calibration's start pose).
+        ``energies`` is the mean of the windows at each offset.
     repeat_energies : (R,) ndarray
         Repeated windows at the start pose (repeatability).
     fit : dict
         :func:`fit_attenuation` parameters.
+    offset_windows : (N, K) ndarray or None
+        Every window at every offset (K = ``windows_per_offset``).
     """
 
     config: RestoreConfig
@@ -87,6 +101,7 @@ class CalibrationResult:
     energies: np.ndarray
     repeat_energies: np.ndarray
     fit: dict[str, float] = field(default_factory=dict)
+    offset_windows: np.ndarray | None = None
 
     def summary(self) -> dict[str, Any]:
         c = self.config
@@ -100,12 +115,44 @@ class CalibrationResult:
             "repeat_cv": float(np.std(self.repeat_energies) / np.mean(self.repeat_energies))
             if self.repeat_energies.size and np.mean(self.repeat_energies) > 0
             else math.nan,
+            "repeat_cv_used": c.repeat_cv,
             "offsets": [float(v) for v in self.offsets],
             "energies": [float(v) for v in self.energies],
+            "offset_windows": None
+            if self.offset_windows is None
+            else [[float(v) for v in row] for row in self.offset_windows],
         }
 
 
-def derive_gains(fit: dict[str, float], repeat_energies, *, axis: Axis) -> dict[str, float]:
+def pooled_cv(windows) -> float:
+    """Window-to-window coefficient of variation pooled over poses.
+
+    Parameters
+    ----------
+    windows : (N, K) array_like
+        K >= 2 windows at each of N poses (a 1-D array is one pose).
+
+    Returns
+    -------
+    cv : float
+        ``sqrt(mean_i(var_i / mean_i^2))`` with ``ddof=1`` variances: the relative
+        repeatability at any pose (poses whose mean is not positive are left out); 0
+        when nothing can be pooled.
+    """
+    w = np.atleast_2d(np.asarray(windows, dtype=float))
+    if w.shape[1] < 2:
+        return 0.0
+    mean = w.mean(axis=1)
+    ok = mean > 0
+    if not ok.any():
+        return 0.0
+    rel = w[ok].var(axis=1, ddof=1) / mean[ok] ** 2
+    return float(math.sqrt(rel.mean()))
+
+
+def derive_gains(
+    fit: dict[str, float], repeat_energies, *, axis: Axis, offset_windows=None
+) -> dict[str, float]:
     """Kp, E_max and T from a fitted curve and repeated energies at one pose.
 
     ``E_max`` is the fitted peak (floor + amplitude).  ``Kp`` is the inverse of the mean
@@ -116,8 +163,9 @@ def derive_gains(fit: dict[str, float], repeat_energies, *, axis: Axis) -> dict[
     bounded to [0.01, 0.2].  The flank distance of strategy "flank" is the width: one
     standard deviation from the peak is where the curve is steepest, so a flank energy
     there says most about where the centre is.  ``repeat_cv`` (the repeatability that
-    strategy "model" weights windows by) is ``std(E) / mean(E)`` of the repeated windows,
-    and ``floor_fraction`` (the prior on the model's floor) the fitted floor over
+    strategy "model" weights windows by) is the CV pooled (:func:`pooled_cv`) over the
+    repeated windows at the start and ``offset_windows`` (several windows at each
+    offset), and ``floor_fraction`` (the prior on the model's floor) the fitted floor over
     ``E_max``.
     """
     e_max = fit["floor"] + fit["amplitude"]
@@ -127,8 +175,15 @@ def derive_gains(fit: dict[str, float], repeat_energies, *, axis: Axis) -> dict[
     rep = np.asarray(repeat_energies, dtype=float)
     std = float(np.std(rep, ddof=1)) if rep.size > 1 else 0.0
     threshold = min(max(3.0 * math.sqrt(2.0) * std / e_max, 0.01), 0.2)
-    mean = float(np.mean(rep)) if rep.size else 0.0
-    repeat_cv = std / mean if mean > 0 else 0.0
+    groups = [rep] if rep.size > 1 else []
+    if offset_windows is not None:
+        ow = np.atleast_2d(np.asarray(offset_windows, dtype=float))
+        if ow.shape[1] > 1:
+            groups += list(ow)
+    # the variance ratios of every pose, weighted by how many windows each holds
+    parts = [(pooled_cv(g[None, :]) ** 2, g.size - 1) for g in groups]
+    dof = sum(d for _, d in parts)
+    repeat_cv = math.sqrt(sum(v * d for v, d in parts) / dof) if dof > 0 else 0.0
     out = {
         "e_max": e_max,
         "threshold": threshold,
@@ -150,6 +205,7 @@ def calibrate(
     axis: Axis | str = Axis.TRANSLATION,
     offsets: Sequence[float] | None = None,
     repeats: int = 6,
+    windows_per_offset: int = WINDOWS_PER_OFFSET,
     config: RestoreConfig | None = None,
     sleep: Callable[[float], None] = time.sleep,
     return_to_start: bool = True,
@@ -166,6 +222,9 @@ def calibrate(
         (+-3 mm or +-12.5 deg).
     repeats : int
         Windows taken at the start pose for the repeatability of E (>= 2).
+    windows_per_offset : int
+        Windows measured at each offset (>= 1), in sweeps of alternating direction; the
+        fit takes their mean, and their spread joins ``repeat_cv``.
     config : RestoreConfig or None
         Base configuration (window, band, limits...); its ``kp``, ``e_max``,
         ``threshold``, ``width``, ``flank``, ``repeat_cv`` and ``floor_fraction`` are
@@ -185,6 +244,11 @@ def calibrate(
         base = base.replace(axis=axis)
     if repeats < 2:
         raise InputError("calibrate: repeats must be >= 2 to measure repeatability")
+    if isinstance(windows_per_offset, bool) or int(windows_per_offset) != windows_per_offset:
+        raise InputError("calibrate: windows_per_offset must be a whole number >= 1")
+    if windows_per_offset < 1:
+        raise InputError("calibrate: windows_per_offset must be >= 1")
+    windows_per_offset = int(windows_per_offset)
     offs = list(_DEFAULT_OFFSETS[axis] if offsets is None else offsets)
     if len(offs) < 4:
         raise InputError("calibrate: need at least 4 offsets to fit the attenuation curve")
@@ -197,9 +261,8 @@ def calibrate(
         started = True
     start = robot.pose()
 
-    settings = measure_settings(base)
-
     def measure_here() -> float:
+        settings = measure_settings(base)
         batch = source.acquire(settings.window)
         reference = None
         if settings.metric == "lockin" and batch.timestamps is not None:
@@ -220,11 +283,21 @@ def calibrate(
 
     try:
         rep = np.array([measure_here() for _ in range(repeats)])
-        measured_x, measured_e = [], []
-        for off in sorted(offs):
-            go_to(off)
-            measured_x.append(axis_position(robot.pose(), start, axis))
-            measured_e.append(measure_here())
+        # a window too short for the rig's disturbances: lengthen it (named settings)
+        while (
+            pooled_cv(rep) > base.max_repeat_cv
+            and 2 * base.window_frames <= base.max_window_frames
+        ):
+            base = base.replace(window_frames=2 * base.window_frames)
+            rep = np.array([measure_here() for _ in range(repeats)])
+        order = sorted(offs)
+        seen_x: dict[float, list[float]] = {o: [] for o in order}
+        seen_e: dict[float, list[float]] = {o: [] for o in order}
+        for sweep in range(windows_per_offset):
+            for off in order if sweep % 2 == 0 else order[::-1]:
+                go_to(off)
+                seen_x[off].append(axis_position(robot.pose(), start, axis))
+                seen_e[off].append(measure_here())
         if return_to_start:
             go_to(0.0)
     except BaseException:
@@ -233,10 +306,14 @@ def calibrate(
     finally:
         if started:
             vibrator.stop()
-    x = np.array(measured_x)
-    e = np.array(measured_e)
-    fit = fit_attenuation(x, e)
-    gains = derive_gains(fit, rep, axis=axis)
+    x = np.array([np.mean(seen_x[o]) for o in order])
+    windows = np.array([seen_e[o] for o in order])
+    e = windows.mean(axis=1)
+    cv = pooled_cv(windows) if windows_per_offset > 1 else 0.0
+    # weights: the pooled relative repeatability at each offset's mean (equal when unknown)
+    sigma = cv * np.maximum(e, 1e-12 * max(float(e.max()), 1e-300)) if cv > 0 else None
+    fit = fit_attenuation(x, e, sigma)
+    gains = derive_gains(fit, rep, axis=axis, offset_windows=windows)
     kp = gains.get("kp", base.kp)
     result_cfg = base.replace(
         kp=kp,
@@ -247,4 +324,11 @@ def calibrate(
         repeat_cv=gains["repeat_cv"],
         floor_fraction=gains["floor_fraction"],
     )
-    return CalibrationResult(config=result_cfg, offsets=x, energies=e, repeat_energies=rep, fit=fit)
+    return CalibrationResult(
+        config=result_cfg,
+        offsets=x,
+        energies=e,
+        repeat_energies=rep,
+        fit=fit,
+        offset_windows=windows,
+    )

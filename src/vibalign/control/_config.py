@@ -110,7 +110,17 @@ class RestoreConfig(Settings):
         controller tries the other side of the start (``start - probe_step``) and
         stops with status ``"no_signal"`` only when that window sees nothing either.
     window_frames : int
-        Frames per acquisition.
+        Frames per acquisition.  :func:`~vibalign.control.calibrate` lengthens it
+        (doubling, up to ``max_window_frames``) while the window-to-window CV of E_avg
+        at the start pose exceeds ``max_repeat_cv``.
+    max_repeat_cv : float
+        The window-to-window coefficient of variation of E_avg that calibration accepts
+        before it lengthens the window.  Under the realistic preset 60-frame windows
+        repeat to 24 %, 120-frame ones to 8 % (a 4-s breath is then one whole cycle of
+        every window, and the band holds three FFT bins instead of one, so a
+        heartbeat-like motion at 1.2 Hz leaks less into it); docs/algorithm.md.
+    max_window_frames : int
+        The longest window calibration may choose.
     settle_s : float
         Wait after each move before acquiring (s).
     min_step, max_step : float
@@ -195,6 +205,8 @@ class RestoreConfig(Settings):
     noise_band: _Band = (3.0, 6.0)
     signal_snr: _Positive = 3.0
     window_frames: Annotated[int, Field(ge=8)] = 60
+    max_repeat_cv: _Positive = 0.1
+    max_window_frames: Annotated[int, Field(ge=8)] = 240
     settle_s: _NonNegative = 0.1
     min_step: Annotated[_Positive | None, _axis_default("min_step")] = None
     max_step: Annotated[_Positive | None, _axis_default("max_step")] = None

@@ -84,6 +84,10 @@ class Observation:
     elapsed_s : float or None
         Time since the run started when the window was complete (s, the loop's
         clock); the controller stops with "max_wall_time" beyond ``max_wall_s``.
+    stderr : float or None
+        Standard error of ``energy`` from the window itself
+        (:attr:`vibalign.energy.Measurement.stderr`, metrics ``tracked``/``lockin``);
+        ``None`` or ``nan``: not measured.
     """
 
     energy: float
@@ -91,6 +95,7 @@ class Observation:
     noise_floor: float | None = None
     spread: float | None = None
     elapsed_s: float | None = None
+    stderr: float | None = None
 
     @property
     def has_signal_info(self) -> bool:
@@ -346,11 +351,14 @@ def _advanced(state, obs, history, **changes):
 
 def observation_sigma(cfg: RestoreConfig, obs: Observation) -> float:
     """Standard deviation of one window's energy: the calibrated repeatability and the
-    landscape's bumps (relative), the split-window spread and the noise floor."""
+    landscape's bumps (relative), the window's own uncertainty (the larger of its
+    split-window spread and its estimator's standard error: both measure the same
+    within-window disturbance) and the noise floor."""
+    own = [v for v in (obs.spread, obs.stderr) if v is not None and math.isfinite(v)]
     return energy_sigma(
         obs.energy,
         relative=math.hypot(cfg.repeat_cv, cfg.landscape_cv),
-        spread=obs.spread,
+        spread=max(own) if own else None,
         noise_floor=obs.noise_floor,
         floor_relative=cfg.floor_uncertainty,
     )
@@ -393,7 +401,7 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
             "step: observation needs a finite energy >= 0 and a finite position, got "
             f"{o.energy}, {o.position}"
         )
-    for name in ("noise_floor", "spread", "elapsed_s"):
+    for name in ("noise_floor", "spread", "elapsed_s", "stderr"):
         v = getattr(o, name)
         if v is not None and not isinstance(v, (int, float)):
             raise InputError(f"step: observation {name} must be a number or None, got {v!r}")
@@ -404,6 +412,7 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
         noise_floor=None if o.noise_floor is None else float(o.noise_floor),
         spread=None if o.spread is None else float(o.spread),
         elapsed_s=None if o.elapsed_s is None else float(o.elapsed_s),
+        stderr=None if o.stderr is None else float(o.stderr),
     )
     signal = sees_signal(cfg, obs)
     state = dataclasses.replace(

@@ -163,6 +163,7 @@ class _Controlled:
         elapsed = float(self.clock() - self.t0)
         acq.extra["spread"] = spread
         acq.extra["elapsed_s"] = elapsed
+        acq.extra["stderr"] = m.stderr
         self.state, command = step(
             self.state,
             Observation(
@@ -171,6 +172,7 @@ class _Controlled:
                 noise_floor=m.noise_floor,
                 spread=spread,
                 elapsed_s=elapsed,
+                stderr=m.stderr,
             ),
         )
         self.command = command

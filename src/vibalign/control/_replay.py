@@ -192,6 +192,7 @@ def replay_session(path: str | os.PathLike, *, config=None) -> ReplayReport:
                 "noise_floor": r.noise_floor,
                 "spread": (r.extra or {}).get("spread"),
                 "elapsed_s": (r.extra or {}).get("elapsed_s"),
+                "stderr": (r.extra or {}).get("stderr"),
             }
             for r in records
         ]
@@ -248,4 +249,5 @@ def _observation(energy, position, extra) -> Observation:
         noise_floor=num("noise_floor"),
         spread=num("spread"),
         elapsed_s=num("elapsed_s"),
+        stderr=num("stderr"),
     )

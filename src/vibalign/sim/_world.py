@@ -86,6 +86,8 @@ class SimWorld:
         self._pose = Pose()
         self._rng = np.random.default_rng([self.seed, 0xF4A])
         self._vib_phase0 = float(np.random.default_rng([self.seed, 0xB1]).uniform(0, 2 * np.pi))
+        # a patient's breathing and heartbeat are not in phase with the run's start
+        self._motion_phase0 = np.random.default_rng([self.seed, 0xB2]).uniform(0, 2 * np.pi, 2)
         # what the motor actually does: (from time s, frequency Hz, amplitude deg), piecewise
         # constant; amplitude 0 = stopped.  The vibrator's readback samples it.
         self._motor_log: list[tuple[float, float, float]] = [(0.0, 0.0, 0.0)]
@@ -734,11 +736,12 @@ class SimWorld:
     def _apply_breathing(self, iq: np.ndarray, t: np.ndarray) -> np.ndarray:
         nu, im = self.nuisance, self.imaging
         dz, dx = self._px
-        s = nu.breathing_amplitude_mm * np.sin(2 * np.pi * nu.breathing_hz * t)
+        breath0, heart0 = self._motion_phase0
+        s = nu.breathing_amplitude_mm * np.sin(2 * np.pi * nu.breathing_hz * t + breath0)
         ang = math.radians(nu.breathing_direction_deg)
         shifts = np.column_stack([s * math.sin(ang) / dz, s * math.cos(ang) / dx])
         if nu.heartbeat_amplitude_mm:
-            hb = nu.heartbeat_amplitude_mm * np.sin(2 * np.pi * nu.heartbeat_hz * t)
+            hb = nu.heartbeat_amplitude_mm * np.sin(2 * np.pi * nu.heartbeat_hz * t + heart0)
             ang = math.radians(nu.heartbeat_direction_deg)
             shifts += np.column_stack([hb * math.sin(ang) / dz, hb * math.cos(ang) / dx])
         out = fourier_shift(iq, shifts, 2.0 * im.k0_per_mm * dz)
