@@ -4,8 +4,12 @@
 
 Each JSON comes from ``vibalign benchmark paper`` (same ``--seed`` and ``--trials``, so
 the same tissues, needles and offsets); the table gives, per axis, the mean / worst
-final error, the mean positions (windows, the final check included) and how the runs
-ended.  Simulation.
+final error, the mean positions (windows, the final check included), how the runs
+ended, and the frames per window the calibration chose.  A second table gives, per
+preset, axis and metric, what the reference calibration measured (width, floor
+fraction, window-to-window CV) and the Cramer-Rao bound those imply for the peak
+position with 6 windows on the peak (:func:`vibalign.control.center_sd_bound`): no
+strategy can do better on those landscapes.  Simulation.
 """
 
 from __future__ import annotations
@@ -15,38 +19,77 @@ import json
 from collections import Counter
 
 from vibalign.control._benchmark import _stats
+from vibalign.control._estimator import center_sd_bound
+
+#: Windows on the peak for the bound (the start, the probe step and the final check of
+#: a 9-window budget are not on it).
+BOUND_WINDOWS = 6
 
 
 def row(result: dict) -> str:
-    cells = [f"`{result['strategy']}`", result.get("preset", "default")]
+    cells = [f"`{result['strategy']}`", result.get("preset", "default"), result.get("metric", "paper")]
     for axis in ("translation", "rotation"):
         rows = [r for r in result["trials"] if r["axis"] == axis]
         if not rows:
-            cells += ["", "", ""]
+            cells += ["", "", "", ""]
             continue
         s = _stats(rows)
         ends = Counter(r["status"] for r in rows)
+        window = result["configs"][axis]["config"].get("window_frames", 60)
         cells += [
             f"{s['mean']:.3f} / {s['worst']:.3f}",
             f"{s['positions_mean']:.1f}",
+            f"{window}",
             ", ".join(f"{k} {v}" for k, v in sorted(ends.items())),
         ]
     cells.append(f"{result['wall_s']:.0f}")
     return "| " + " | ".join(cells) + " |"
 
 
+def bound_rows(results: list[dict]) -> list[str]:
+    seen, out = set(), []
+    for result in results:
+        for axis, c in result["configs"].items():
+            key = (result.get("preset", "default"), axis, result.get("metric", "paper"))
+            if key in seen:
+                continue
+            seen.add(key)
+            cfg, fit = c["config"], c["calibration"]["fit"]
+            e_max = fit["floor"] + fit["amplitude"]
+            ff = min(max(fit["floor"] / e_max, 0.0), 0.99)
+            cv = max(float(cfg.get("repeat_cv", 0.0)), float(cfg.get("landscape_cv", 0.02)))
+            sd = center_sd_bound(width=fit["width"], floor_fraction=ff, cv=cv, windows=BOUND_WINDOWS)
+            out.append(
+                f"| {key[0]} | {axis} | {key[2]} | {cfg.get('window_frames', 60)} | "
+                f"{fit['width']:.2f} | {ff:.2f} | {100 * float(cfg.get('repeat_cv', 0)):.1f} % | "
+                f"{sd:.3f} | {0.8 * sd:.3f} |"
+            )
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("results", nargs="+")
     a = ap.parse_args()
-    print(
-        "| strategy | preset | translation mean / worst (mm) | positions | ends "
-        "| rotation mean / worst (deg) | positions | ends | wall (s) |"
-    )
-    print("|---|---|---|---|---|---|---|---|---|")
+    results = []
     for path in a.results:
         with open(path, encoding="utf-8") as f:
-            print(row(json.load(f)))
+            results.append(json.load(f))
+    print(
+        "| strategy | preset | metric | translation mean / worst (mm) | positions | frames | ends "
+        "| rotation mean / worst (deg) | positions | frames | ends | wall (s) |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in results:
+        print(row(r))
+    print()
+    print(
+        "| preset | axis | metric | frames | calibrated width | floor fraction | window CV "
+        f"| bound on sd(centre), {BOUND_WINDOWS} windows | implied mean error |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    for line in bound_rows(results):
+        print(line)
 
 
 if __name__ == "__main__":

@@ -403,6 +403,10 @@ def register(app: typer.Typer) -> None:
                 "or tcp://HOST:PORT (a running dask scheduler). Needs vibalign[dask].",
             ),
         ] = None,
+        metric: Annotated[
+            str,
+            typer.Option("--metric", help="Energy measured: paper (default), tracked or lockin."),
+        ] = "paper",
     ) -> None:
         """The paper's protocol (1-3 mm, 2.5-12.5°, both signs) in simulation."""
         from ..control._benchmark import format_table, run_paper_benchmark
@@ -418,6 +422,7 @@ def register(app: typer.Typer) -> None:
             axes=tuple(axis) if axis else ("translation", "rotation"),
             geometry=geometry,
             scheduler=scheduler,
+            metric=metric,
         )
         if json_out:
             echo_json(result["summary"])

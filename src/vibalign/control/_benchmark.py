@@ -120,6 +120,7 @@ def reference_configs(
     seed: int = 99_991,
     axes=("translation", "rotation"),
     geometry: str = "inplane",
+    metric: str = "paper",
 ) -> dict[str, dict[str, Any]]:
     """Calibrate each axis once on a reference world (its own tissue seed).
 
@@ -127,6 +128,7 @@ def reference_configs(
     the trial's needle; ``e_max`` is left to the running maximum (each trial is a new
     insertion whose peak energy is unknown).  The reference needle has the default
     angle and depth and, for ``geometry="inplane"``, enters 5 mm beyond the array.
+    ``metric`` is the energy every window is measured with (``RestoreConfig.metric``).
     """
     _check_geometry(geometry)
     from ..hardware._worlds import sim_world
@@ -137,7 +139,8 @@ def reference_configs(
         if axis.value not in axes:
             continue
         w = sim_world(seed=seed, preset=preset, **_placement(geometry, 5.0, preset))
-        cal = calibrate(w.robot, w.source, w.vibrator, axis=axis, config=RestoreConfig(axis=axis))
+        base = RestoreConfig(axis=axis, metric=metric)
+        cal = calibrate(w.robot, w.source, w.vibrator, axis=axis, config=base)
         cfg = cal.config.replace(e_max=None, strategy=strategy)
         out[axis.value] = {"config": cfg.to_dict(), "calibration": cal.summary()}
     return out
@@ -214,7 +217,10 @@ def format_table(result: dict[str, Any]) -> str:
     for axis, per in result["per_offset"].items():
         unit = PAPER_FIGURES[axis]["unit"]
         geo = result.get("geometry", "centred")
-        lines.append(f"{axis} (SIMULATION, strategy {result['strategy']}, needle {geo})")
+        metric = result.get("metric", "paper")
+        lines.append(
+            f"{axis} (SIMULATION, strategy {result['strategy']}, metric {metric}, needle {geo})"
+        )
         lines.append(
             f"  {'offset':>9} {'mean':>6} {'std':>6} {'worst':>6} {'positions':>9} "
             f"{'frames':>7} {'sim s':>6} {'wall s':>6} {'visible':>7}"
@@ -278,11 +284,13 @@ def run_paper_benchmark(
     axes=("translation", "rotation"),
     geometry: str = "inplane",
     scheduler: str | None = None,
+    metric: str = "paper",
 ) -> dict[str, Any]:
     """Run the protocol; write ``out`` (JSON) and a box plot next to it.
 
     ``geometry`` places the needles (see :func:`trial_specs`); ``scheduler`` runs the
-    trials on Dask instead of ``workers`` local processes (see :func:`map_tasks`).
+    trials on Dask instead of ``workers`` local processes (see :func:`map_tasks`);
+    ``metric`` is the energy measured (``RestoreConfig.metric``: paper, tracked, lockin).
 
     Returns
     -------
@@ -295,7 +303,9 @@ def run_paper_benchmark(
     scheduler = check_scheduler(scheduler)
     t0 = time.perf_counter()
     axes = tuple(Axis(a).value for a in axes)
-    configs = reference_configs(preset=preset, strategy=strategy, axes=axes, geometry=geometry)
+    configs = reference_configs(
+        preset=preset, strategy=strategy, axes=axes, geometry=geometry, metric=metric
+    )
     specs = trial_specs(trials, seed=seed, preset=preset, axes=axes, geometry=geometry)
     if log:
         where = f"Dask {scheduler}" if scheduler else f"{workers} worker(s)"
@@ -309,6 +319,7 @@ def run_paper_benchmark(
     result = {
         **summarize(results, trials),
         "strategy": strategy,
+        "metric": metric,
         "preset": preset,
         "geometry": geometry,
         "paper": PAPER_FIGURES,

@@ -26,6 +26,10 @@ __all__ = ["CalibrationResult", "attenuation_model", "calibrate", "fit_attenuati
 #: the sweep instead of tilting it), brings it back.
 WINDOWS_PER_OFFSET = 3
 
+#: The loosest width prior calibration hands strategy "model" (relative sd): a width
+#: known worse than this is left almost free (the fit's own bounds still hold it).
+MAX_WIDTH_PRIOR_CV = 1.0
+
 _DEFAULT_OFFSETS = {
     Axis.TRANSLATION: (-3.0, -2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0, 3.0),
     Axis.ROTATION: (-12.5, -7.5, -5.0, -2.5, 0.0, 2.5, 5.0, 7.5, 12.5),
@@ -45,7 +49,8 @@ def fit_attenuation(offsets, energies, sigma=None) -> dict[str, float]:
     Returns
     -------
     params : dict
-        ``floor``, ``amplitude``, ``center``, ``width`` and ``rms`` (residual).
+        ``floor``, ``amplitude``, ``center``, ``width``, ``width_sd`` (its standard error,
+        from the fit's covariance scaled by the residuals) and ``rms`` (residual).
     """
     from scipy.optimize import curve_fit
 
@@ -62,7 +67,7 @@ def fit_attenuation(offsets, energies, sigma=None) -> dict[str, float]:
     hi = [np.inf, np.inf, float(x.max()) + span, 4 * span]
     p0[0] = min(max(p0[0], lo[0]), 1e300)
     try:
-        popt, _ = curve_fit(
+        popt, pcov = curve_fit(
             attenuation_model, x, y, p0=p0, bounds=(lo, hi), maxfev=10000, sigma=sigma
         )
     except (RuntimeError, ValueError) as exc:
@@ -73,6 +78,7 @@ def fit_attenuation(offsets, energies, sigma=None) -> dict[str, float]:
         "amplitude": float(popt[1]),
         "center": float(popt[2]),
         "width": float(popt[3]),
+        "width_sd": float(math.sqrt(pcov[3, 3])) if np.isfinite(pcov[3, 3]) else math.inf,
         "rms": rms,
     }
 
@@ -191,6 +197,7 @@ def derive_gains(
         "flank": width,
         "repeat_cv": repeat_cv,
         "floor_fraction": min(max(fit["floor"] / e_max, 0.0), 0.95) if e_max > 0 else 0.0,
+        "width_cv": fit.get("width_sd", 0.0) / width if width > 0 else math.inf,
     }
     if kp is not None and math.isfinite(kp):
         out["kp"] = kp
@@ -323,6 +330,8 @@ def calibrate(
         flank=gains["flank"],
         repeat_cv=gains["repeat_cv"],
         floor_fraction=gains["floor_fraction"],
+        # the width prior is no tighter than the calibration knows the width
+        width_prior_cv=min(max(base.width_prior_cv, gains["width_cv"]), MAX_WIDTH_PRIOR_CV),
     )
     return CalibrationResult(
         config=result_cfg,

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PeakFit", "center_variance_after", "energy_sigma", "fit_peak"]
+__all__ = ["PeakFit", "center_sd_bound", "center_variance_after", "energy_sigma", "fit_peak"]
 
 #: The fitted width stays within these multiples of the prior width (a fit that wants
 #: more is not the calibrated kind of peak); with ``width_prior_cv`` 0.3 they are far
@@ -242,3 +242,41 @@ def center_variance_after(fit: PeakFit, x: float, sigma: float) -> float:
         return float(np.linalg.inv(info)[2, 2])
     except np.linalg.LinAlgError:
         return float(np.linalg.pinv(info)[2, 2])
+
+
+def center_sd_bound(*, width: float, floor_fraction: float, cv: float, windows: int) -> float:
+    """The smallest standard deviation of the peak position ``windows`` windows can give.
+
+    A Cramer-Rao bound for the attenuation model with everything but the centre known:
+    each window at distance ``u`` widths from the centre carries the Fisher information
+    ``(dE/dc)^2 / sigma^2`` with ``sigma = cv * E`` (multiplicative window noise), and
+    the best design puts every window at the ``u`` that maximises it.  No estimator or
+    policy does better with as many windows; fitting the floor, amplitude and width too
+    only widens it.
+
+    Parameters
+    ----------
+    width : float
+        Attenuation width (axis units), > 0.
+    floor_fraction : float
+        ``floor / (floor + amplitude)``, in [0, 1).
+    cv : float
+        Window-to-window coefficient of variation of E_avg, > 0.
+    windows : int
+        Windows spent on the peak (>= 1).
+
+    Returns
+    -------
+    sd : float
+        Axis units.
+    """
+    if not (width > 0 and 0 <= floor_fraction < 1 and cv > 0 and windows >= 1):
+        raise ValueError(
+            "center_sd_bound: need width > 0, 0 <= floor_fraction < 1, cv > 0, windows >= 1"
+        )
+    u = np.linspace(0.01, 4.0, 4000)
+    g = np.exp(-0.5 * u * u)
+    amp = 1.0 - floor_fraction
+    slope = amp * g * u / width  # dE/dc at u widths from the centre (peak energy 1)
+    info = (slope / (cv * (floor_fraction + amp * g))) ** 2
+    return float(1.0 / math.sqrt(windows * float(info.max())))
