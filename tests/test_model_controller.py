@@ -17,6 +17,7 @@ from vibalign import Axis
 from vibalign.control import (
     Observation,
     RestoreConfig,
+    center_sd_bound,
     center_variance_after,
     clip_move,
     fit_peak,
@@ -238,3 +239,57 @@ def test_observation_fields_are_validated():
 
     with pytest.raises(InputError, match="noise_floor"):
         step(initial_state(RestoreConfig()), Observation(1.0, 0.0, noise_floor="x"))
+
+
+# -- what the landscape allows -------------------------------------------------------
+
+
+def test_center_sd_bound_grows_with_noise_and_floor_and_falls_with_windows():
+    b = {
+        k: center_sd_bound(width=1.3, floor_fraction=f, cv=cv, windows=n)
+        for k, (f, cv, n) in {
+            "base": (0.2, 0.05, 6), "noisier": (0.2, 0.10, 6), "flatter": (0.8, 0.05, 6),
+            "more": (0.2, 0.05, 24),
+        }.items()
+    }  # fmt: skip
+    assert b["noisier"] == pytest.approx(2 * b["base"], rel=1e-6)  # linear in the CV
+    assert b["more"] == pytest.approx(b["base"] / 2, rel=1e-6)  # 1 / sqrt(windows)
+    assert b["flatter"] > 2 * b["base"]  # a high floor hides the peak
+    assert center_sd_bound(width=2.6, floor_fraction=0.2, cv=0.05, windows=6) == pytest.approx(
+        2 * b["base"], rel=1e-6
+    )
+    with pytest.raises(ValueError, match="floor_fraction"):
+        center_sd_bound(width=1.0, floor_fraction=1.0, cv=0.1, windows=3)
+
+
+def test_no_fit_beats_the_bound_on_drawn_noisy_sweeps():
+    # 6 windows per draw, at the bound's own best design (both flanks), the width and
+    # floor known: the fitted centres scatter at least as much as the bound says
+    rng = np.random.default_rng(31)
+    width, ff, cv = 1.3, 0.4, 0.10
+    bound = center_sd_bound(width=width, floor_fraction=ff, cv=cv, windows=6)
+    x = np.array([-1.1, -1.0, -0.9, 0.9, 1.0, 1.1]) * width
+    centres = []
+    for _ in range(200):
+        truth = rng.normal(0, 0.1)
+        e = ff + (1 - ff) * np.exp(-0.5 * ((x - truth) / width) ** 2)
+        e = e * (1 + cv * rng.standard_normal(x.size))
+        fit = fit_peak(x, e, cv * e, width=width, width_prior_cv=0.0, floor_fraction=ff,
+                       floor_prior_sd=1e-3)  # fmt: skip
+        centres.append(fit.center - truth)
+    sd = float(np.std(centres))
+    assert 0.9 * bound <= sd <= 2.0 * bound, (sd, bound)
+
+
+def test_a_window_with_a_large_stderr_weighs_less():
+    from vibalign.control._controller import observation_sigma
+
+    cfg = RestoreConfig(repeat_cv=0.05, landscape_cv=0.0)
+    quiet = observation_sigma(cfg, Observation(energy=100.0, position=0.0))
+    loud = observation_sigma(cfg, Observation(energy=100.0, position=0.0, stderr=20.0))
+    both = observation_sigma(cfg, Observation(100.0, 0.0, spread=10.0, stderr=20.0))
+    assert quiet == pytest.approx(5.0)
+    assert loud == pytest.approx(math.hypot(5.0, 20.0))
+    assert both == pytest.approx(loud)  # the larger of the window's own two estimates
+    nan = observation_sigma(cfg, Observation(100.0, 0.0, stderr=float("nan")))
+    assert nan == pytest.approx(quiet)

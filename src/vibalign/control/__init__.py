@@ -23,7 +23,7 @@ from ._controller import (
     peak_estimate,
     step,
 )
-from ._estimator import PeakFit, center_variance_after, energy_sigma, fit_peak
+from ._estimator import PeakFit, center_sd_bound, center_variance_after, energy_sigma, fit_peak
 from ._loop import axis_position, measure_settings, record, restore, split_window_spread
 from ._replay import ReplayReport, replay_session
 
@@ -42,6 +42,7 @@ __all__ = [
     "attenuation_peak",
     "axis_position",
     "calibrate",
+    "center_sd_bound",
     "center_variance_after",
     "clip_move",
     "energy_sigma",
