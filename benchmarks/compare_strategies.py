@@ -1,6 +1,13 @@
 """Strategies side by side on the same trials: one markdown row per benchmark JSON.
 
     python benchmarks/compare_strategies.py benchmarks/results/paper_*_seed7.json
+    python benchmarks/compare_strategies.py --run --preset realistic --seed 7 --trials 1 \
+        --strategies model,flank,paper          # run them first, one calibration for all
+
+``--run`` does what ``vibalign benchmark paper --strategy S`` does for each strategy S
+(the same reference calibration, which does not depend on the strategy, the same drawn
+trials) but calibrates once, and writes ``paper_<strategy>_<preset>_<metric>_seed<seed>.json``
+in the benchmark's own format into ``--out-dir``.
 
 Each JSON comes from ``vibalign benchmark paper`` (same ``--seed`` and ``--trials``, so
 the same tissues, needles and offsets); the table gives, per axis, the mean / worst
@@ -27,7 +34,11 @@ BOUND_WINDOWS = 6
 
 
 def row(result: dict) -> str:
-    cells = [f"`{result['strategy']}`", result.get("preset", "default"), result.get("metric", "paper")]
+    cells = [
+        f"`{result['strategy']}`",
+        result.get("preset", "default"),
+        result.get("metric", "paper"),
+    ]
     for axis in ("translation", "rotation"):
         rows = [r for r in result["trials"] if r["axis"] == axis]
         if not rows:
@@ -58,7 +69,9 @@ def bound_rows(results: list[dict]) -> list[str]:
             e_max = fit["floor"] + fit["amplitude"]
             ff = min(max(fit["floor"] / e_max, 0.0), 0.99)
             cv = max(float(cfg.get("repeat_cv", 0.0)), float(cfg.get("landscape_cv", 0.02)))
-            sd = center_sd_bound(width=fit["width"], floor_fraction=ff, cv=cv, windows=BOUND_WINDOWS)
+            sd = center_sd_bound(
+                width=fit["width"], floor_fraction=ff, cv=cv, windows=BOUND_WINDOWS
+            )
             out.append(
                 f"| {key[0]} | {axis} | {key[2]} | {cfg.get('window_frames', 60)} | "
                 f"{fit['width']:.2f} | {ff:.2f} | {100 * float(cfg.get('repeat_cv', 0)):.1f} % | "
@@ -67,12 +80,79 @@ def bound_rows(results: list[dict]) -> list[str]:
     return out
 
 
+def run(a) -> list[str]:
+    """Run the benchmark for each strategy on the same trials; returns the JSON paths."""
+    import os
+    import time
+    from pathlib import Path
+
+    from vibalign._json import json_safe
+    from vibalign.control._benchmark import (
+        PAPER_FIGURES,
+        box_plot,
+        reference_configs,
+        run_trial,
+        summarize,
+        trial_specs,
+    )
+    from vibalign.control._parallel import map_tasks
+
+    t0 = time.perf_counter()
+    axes = tuple(a.axis) if a.axis else ("translation", "rotation")
+    configs = reference_configs(preset=a.preset, axes=axes, metric=a.metric)
+    cal_s = time.perf_counter() - t0
+    specs = trial_specs(a.trials, seed=a.seed, preset=a.preset, axes=axes)
+    paths = []
+    for strategy in a.strategies.split(","):
+        t1 = time.perf_counter()
+        cfgs = {
+            k: {**v, "config": {**v["config"], "strategy": strategy}} for k, v in configs.items()
+        }
+        rows = list(
+            map_tasks(
+                run_trial, specs, [cfgs[s["axis"]]["config"] for s in specs], workers=a.workers
+            )
+        )
+        result = {
+            **summarize(rows, a.trials),
+            "strategy": strategy,
+            "metric": a.metric,
+            "preset": a.preset,
+            "geometry": "inplane",
+            "paper": PAPER_FIGURES,
+            "configs": cfgs,
+            "trials": rows,
+            "workers": a.workers,
+            "scheduler": None,
+            "cpu_count": os.cpu_count(),
+            "seed": a.seed,
+            "wall_s": cal_s + time.perf_counter() - t1,
+        }
+        out = Path(a.out_dir) / f"paper_{strategy}_{a.preset}_{a.metric}_seed{a.seed}.json"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(json_safe(result), indent=1), encoding="utf-8")
+        box_plot(rows, out.with_suffix(".png"))
+        print(f"wrote {out}", flush=True)
+        paths.append(str(out))
+    return paths
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("results", nargs="+")
+    ap.add_argument("results", nargs="*")
+    ap.add_argument("--run", action="store_true", help="run the strategies first")
+    ap.add_argument("--preset", default="default")
+    ap.add_argument("--metric", default="paper")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--trials", type=int, default=1)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--strategies", default="model,flank,paper")
+    ap.add_argument("--axis", action="append", default=None)
+    ap.add_argument("--out-dir", default="benchmarks/results")
     a = ap.parse_args()
+    paths = list(a.results) + (run(a) if a.run else [])
     results = []
-    for path in a.results:
+    for path in paths:
         with open(path, encoding="utf-8") as f:
             results.append(json.load(f))
     print(

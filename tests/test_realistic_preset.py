@@ -35,3 +35,21 @@ def test_realistic_disturbances_make_windows_differ_at_one_pose():
         return float(np.std(es) / np.mean(es))
 
     assert cv(noisy) > 0.02 > cv(quiet)
+
+
+def test_breathing_starts_at_a_phase_drawn_from_the_world_seed():
+    # a patient's breath is not in phase with the run's start: the first window of a run
+    # must not always cover the same part of a breath.  Breathing alone (no vibration,
+    # a still tissue otherwise): the first window's energy follows the phase.
+    small = {"shape": (48, 48), "width_mm": 20.0, "depth_range_mm": (22.0, 38.0)}
+
+    def first_window(seed):
+        w = SimWorld.create(
+            preset="default", seed=seed, vibrating=False, breathing_amplitude_mm=0.3, **small
+        )
+        return w._motion_phase0[0], w.source.acquire(15).frames.astype(float)
+
+    phases = [first_window(s)[0] for s in range(8)]
+    assert np.ptp(phases) > 2.0  # spread over the cycle, not one fixed phase
+    assert first_window(3)[0] == first_window(3)[0]  # the same world breathes alike
+    np.testing.assert_array_equal(first_window(3)[1], first_window(3)[1])
