@@ -156,6 +156,20 @@ def pooled_cv(windows) -> float:
     return float(math.sqrt(rel.mean()))
 
 
+def _repeat_cv(repeat_energies, offset_windows=None) -> float:
+    """The CV pooled over the repeats at one pose and the windows at each offset, each
+    pose's relative variance weighted by its degrees of freedom."""
+    rep = np.asarray(repeat_energies, dtype=float)
+    groups = [rep] if rep.size > 1 else []
+    if offset_windows is not None:
+        ow = np.atleast_2d(np.asarray(offset_windows, dtype=float))
+        if ow.shape[1] > 1:
+            groups += list(ow)
+    parts = [(pooled_cv(g[None, :]) ** 2, g.size - 1) for g in groups]
+    dof = sum(d for _, d in parts)
+    return math.sqrt(sum(v * d for v, d in parts) / dof) if dof > 0 else 0.0
+
+
 def derive_gains(
     fit: dict[str, float], repeat_energies, *, axis: Axis, offset_windows=None
 ) -> dict[str, float]:
@@ -181,15 +195,7 @@ def derive_gains(
     rep = np.asarray(repeat_energies, dtype=float)
     std = float(np.std(rep, ddof=1)) if rep.size > 1 else 0.0
     threshold = min(max(3.0 * math.sqrt(2.0) * std / e_max, 0.01), 0.2)
-    groups = [rep] if rep.size > 1 else []
-    if offset_windows is not None:
-        ow = np.atleast_2d(np.asarray(offset_windows, dtype=float))
-        if ow.shape[1] > 1:
-            groups += list(ow)
-    # the variance ratios of every pose, weighted by how many windows each holds
-    parts = [(pooled_cv(g[None, :]) ** 2, g.size - 1) for g in groups]
-    dof = sum(d for _, d in parts)
-    repeat_cv = math.sqrt(sum(v * d for v, d in parts) / dof) if dof > 0 else 0.0
+    repeat_cv = _repeat_cv(rep, offset_windows)
     out = {
         "e_max": e_max,
         "threshold": threshold,
@@ -288,23 +294,24 @@ def calibrate(
             if base.settle_s:
                 sleep(base.settle_s)
 
+    order = sorted(offs)
     try:
-        rep = np.array([measure_here() for _ in range(repeats)])
-        # a window too short for the rig's disturbances: lengthen it (named settings)
-        while (
-            pooled_cv(rep) > base.max_repeat_cv
-            and 2 * base.window_frames <= base.max_window_frames
-        ):
-            base = base.replace(window_frames=2 * base.window_frames)
+        while True:
             rep = np.array([measure_here() for _ in range(repeats)])
-        order = sorted(offs)
-        seen_x: dict[float, list[float]] = {o: [] for o in order}
-        seen_e: dict[float, list[float]] = {o: [] for o in order}
-        for sweep in range(windows_per_offset):
-            for off in order if sweep % 2 == 0 else order[::-1]:
-                go_to(off)
-                seen_x[off].append(axis_position(robot.pose(), start, axis))
-                seen_e[off].append(measure_here())
+            seen_x: dict[float, list[float]] = {o: [] for o in order}
+            seen_e: dict[float, list[float]] = {o: [] for o in order}
+            for sweep in range(windows_per_offset):
+                for off in order if sweep % 2 == 0 else order[::-1]:
+                    go_to(off)
+                    seen_x[off].append(axis_position(robot.pose(), start, axis))
+                    seen_e[off].append(measure_here())
+            cv = _repeat_cv(rep, np.array([seen_e[o] for o in order]))
+            # windows too short for the rig's disturbances: lengthen them and measure
+            # again (decided on every window of the sweep, not on the few repeats)
+            if cv <= base.max_repeat_cv or 2 * base.window_frames > base.max_window_frames:
+                break
+            base = base.replace(window_frames=2 * base.window_frames)
+            go_to(0.0)
         if return_to_start:
             go_to(0.0)
     except BaseException:

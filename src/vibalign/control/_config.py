@@ -111,8 +111,9 @@ class RestoreConfig(Settings):
         stops with status ``"no_signal"`` only when that window sees nothing either.
     window_frames : int
         Frames per acquisition.  :func:`~vibalign.control.calibrate` lengthens it
-        (doubling, up to ``max_window_frames``) while the window-to-window CV of E_avg
-        at the start pose exceeds ``max_repeat_cv``.
+        (doubling, up to ``max_window_frames``, and measuring again) while the
+        window-to-window CV of E_avg, pooled over the repeats at the start pose and the
+        windows at each offset, exceeds ``max_repeat_cv``.
     max_repeat_cv : float
         The window-to-window coefficient of variation of E_avg that calibration accepts
         before it lengthens the window.  Under the realistic preset 60-frame windows
