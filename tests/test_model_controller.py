@@ -293,3 +293,28 @@ def test_a_window_with_a_large_stderr_weighs_less():
     assert both == pytest.approx(loud)  # the larger of the window's own two estimates
     nan = observation_sigma(cfg, Observation(100.0, 0.0, stderr=float("nan")))
     assert nan == pytest.approx(quiet)
+
+
+def test_realistic_shaped_landscapes_end_near_the_plane_within_the_budget():
+    # the realistic preset's translation landscape as its reference calibration measures
+    # it at 120-frame windows (floor 76 % of the peak, 5.7 % window CV; docs/results.md):
+    # the bound on the mean error is 0.14 mm with 6 windows on the peak, so the rate
+    # asked here is a loose one
+    rng = np.random.default_rng([2026, 12, 16])
+    width, floor, cv = 1.2, 0.76, 0.06
+    cfg = RestoreConfig(
+        strategy="model", width=width, repeat_cv=cv, floor_fraction=floor, axis="translation"
+    )
+    errs, windows = [], []
+    for _ in range(20):
+        offset = float(rng.choice((1.0, 1.5, 2.0, 2.5, 3.0)) * rng.choice([-1.0, 1.0]))
+        w = width * rng.uniform(0.8, 1.25)
+
+        def energy(x, offset=offset, w=w):
+            return floor + (1 - floor) * math.exp(-0.5 * ((x - offset) / w) ** 2)
+
+        final, n, _ = drive(cfg, energy, rng, cv)
+        errs.append(abs(final - offset))
+        windows.append(n)
+    assert sum(e <= 0.6 for e in errs) >= 16, errs
+    assert max(windows) <= cfg.max_positions
