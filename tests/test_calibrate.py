@@ -106,9 +106,7 @@ def test_calibrate_lengthens_the_window_only_while_windows_do_not_repeat():
     def noise(n):
         return 0.3 if n < 120 else 0.02
 
-    rigs = [
-        _ShortWindowNoise(gaussian(1.5), noise_by_frames=noise, seed=s) for s in range(2)
-    ]
+    rigs = [_ShortWindowNoise(gaussian(1.5), noise_by_frames=noise, seed=s) for s in range(2)]
     long = calibrate(rigs[0].robot, rigs[0].source, rigs[0].vibrator, sleep=lambda s: None)
     assert long.config.window_frames == 120
     assert long.config.repeat_cv < 0.1  # measured at the window it chose
@@ -147,8 +145,15 @@ def test_several_windows_per_offset_give_a_truer_width_under_noise():
     for seed in np.random.default_rng(2026).integers(0, 10_000, 12):
         for k in errs:
             w = AnalyticWorld(gaussian(1.5, floor=0.3), energy_noise=0.15, seed=int(seed))
-            r = calibrate(w.robot, w.source, w.vibrator, sleep=lambda s: None,
-                          windows_per_offset=k, config=RestoreConfig(max_repeat_cv=1.0))  # fmt: skip
+            cfg = RestoreConfig(max_repeat_cv=1.0)
+            r = calibrate(
+                w.robot,
+                w.source,
+                w.vibrator,
+                sleep=lambda s: None,
+                windows_per_offset=k,
+                config=cfg,
+            )
             errs[k].append(abs(r.fit["width"] - 1.5))
     assert np.median(errs[3]) < np.median(errs[1])
     assert np.mean(errs[3]) < 0.8 * np.mean(errs[1])
