@@ -124,6 +124,9 @@ def next_position(cfg, fit: PeakFit, history, sigmas, *, floor: float | None) ->
         e = float(fit.predict(x))
         s = energy_sigma(e, relative=rel, noise_floor=floor, floor_relative=cfg.floor_uncertainty)
         scored.append((center_variance_after(fit, x, s), abs(x - p), x))
-    best = min(v for v, _, _ in scored)
-    close = [t for t in scored if t[0] <= best * (1.0 + DESIGN_TIE)]
+    finite = [t for t in scored if math.isfinite(t[0])]
+    if not finite:  # a degenerate fit (e.g. zero energies): no design, stay nearest
+        return min(scored, key=lambda t: t[1])[2]
+    best = min(v for v, _, _ in finite)
+    close = [t for t in finite if t[0] <= best + DESIGN_TIE * abs(best)]
     return min(close, key=lambda t: t[1])[2]
