@@ -124,6 +124,7 @@ def reference_configs(
     geometry: str = "inplane",
     workers: int = 1,
     scheduler: str | None = None,
+    metric: str = "paper",
 ) -> dict[str, dict[str, Any]]:
     """Calibrate each axis once on a reference world (its own tissue seed).
 
@@ -132,7 +133,8 @@ def reference_configs(
     insertion whose peak energy is unknown).  The reference needle has the default
     angle and depth and, for ``geometry="inplane"``, enters 5 mm beyond the array.
     The axes are independent tasks: ``workers``/``scheduler`` run them side by side
-    (see :func:`map_tasks`), with the same result.
+    (see :func:`map_tasks`), with the same result.  ``metric`` is the energy every window
+    is measured with (``RestoreConfig.metric``).
     """
     _check_geometry(geometry)
     todo = [axis.value for axis in Axis if axis.value in axes]
@@ -144,6 +146,7 @@ def reference_configs(
         [strategy] * n,
         [seed] * n,
         [geometry] * n,
+        [metric] * n,
         workers=max(1, min(workers, n)),
         scheduler=scheduler,
     )
@@ -151,7 +154,7 @@ def reference_configs(
 
 
 def _reference_axis(
-    axis: str, preset: str, strategy: str, seed: int, geometry: str
+    axis: str, preset: str, strategy: str, seed: int, geometry: str, metric: str = "paper"
 ) -> dict[str, Any]:
     """One axis of :func:`reference_configs` (top-level so that workers can run it)."""
     from ..hardware._worlds import sim_world
@@ -159,7 +162,8 @@ def _reference_axis(
 
     axis = Axis(axis)
     w = sim_world(seed=seed, preset=preset, **_placement(geometry, 5.0, preset))
-    cal = calibrate(w.robot, w.source, w.vibrator, axis=axis, config=RestoreConfig(axis=axis))
+    base = RestoreConfig(axis=axis, metric=metric)
+    cal = calibrate(w.robot, w.source, w.vibrator, axis=axis, config=base)
     cfg = cal.config.replace(e_max=None, strategy=strategy)
     return {"config": cfg.to_dict(), "calibration": cal.summary()}
 
@@ -235,7 +239,10 @@ def format_table(result: dict[str, Any]) -> str:
     for axis, per in result["per_offset"].items():
         unit = PAPER_FIGURES[axis]["unit"]
         geo = result.get("geometry", "centred")
-        lines.append(f"{axis} (SIMULATION, strategy {result['strategy']}, needle {geo})")
+        metric = result.get("metric", "paper")
+        lines.append(
+            f"{axis} (SIMULATION, strategy {result['strategy']}, metric {metric}, needle {geo})"
+        )
         lines.append(
             f"  {'offset':>9} {'mean':>6} {'std':>6} {'worst':>6} {'positions':>9} "
             f"{'frames':>7} {'sim s':>6} {'wall s':>6} {'visible':>7}"
@@ -299,11 +306,13 @@ def run_paper_benchmark(
     axes=("translation", "rotation"),
     geometry: str = "inplane",
     scheduler: str | None = None,
+    metric: str = "paper",
 ) -> dict[str, Any]:
     """Run the protocol; write ``out`` (JSON) and a box plot next to it.
 
     ``geometry`` places the needles (see :func:`trial_specs`); ``scheduler`` runs the
-    trials on Dask instead of ``workers`` local processes (see :func:`map_tasks`).
+    trials on Dask instead of ``workers`` local processes (see :func:`map_tasks`);
+    ``metric`` is the energy measured (``RestoreConfig.metric``: paper, tracked, lockin).
 
     Returns
     -------
@@ -323,6 +332,7 @@ def run_paper_benchmark(
         geometry=geometry,
         workers=workers,
         scheduler=scheduler,
+        metric=metric,
     )
     specs = trial_specs(trials, seed=seed, preset=preset, axes=axes, geometry=geometry)
     if log:
@@ -337,6 +347,7 @@ def run_paper_benchmark(
     result = {
         **summarize(results, trials),
         "strategy": strategy,
+        "metric": metric,
         "preset": preset,
         "geometry": geometry,
         "paper": PAPER_FIGURES,
