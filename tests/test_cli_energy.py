@@ -304,3 +304,24 @@ def test_device_cuda_without_cupy_exits_2_with_one_line(tmp_path, monkeypatch):
     assert r.exit_code == 2 and "device: expected one of cpu, cuda" in r.stderr
     r = _run(tmp_path / "s.npy", "--fps", FS, "--device", "cpu", "--json")
     assert r.exit_code == 0 and json.loads(r.stdout)["metric"] > 0
+
+
+def test_motion_option_reaches_the_energy_and_bad_combinations_fail(tmp_path):
+    _offbin(tmp_path / "o.npz")
+    from vibalign.energy import vibration_energy
+
+    r = _run(tmp_path / "o.npz", "--metric", "tracked", "--motion", "rigid", "--json")
+    assert r.exit_code == 0, r.stderr
+    rigid = json.loads(r.stdout)
+    d = np.load(tmp_path / "o.npz")
+    api = vibration_energy(d["frames"], fs=FS, method="tracked", motion="rigid",
+                           timestamps=d["timestamps"])  # fmt: skip
+    assert rigid["metric"] == pytest.approx(api.energy, rel=1e-9)
+    for args, match in (
+        (["--motion", "rigid"], "motion needs metric"),
+        (["--metric", "tracked", "--motion", "displacement"], "needs metric='lockin'"),
+        (["--metric", "tracked", "--normalise-amplitude"], "normalise needs"),
+    ):
+        r = _run(tmp_path / "o.npz", *args)
+        assert r.exit_code == 2
+        assert match in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr

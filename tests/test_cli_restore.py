@@ -37,6 +37,11 @@ def test_bad_world_and_config_are_one_line_errors(tmp_path):
     assert res.exit_code == 2 and "--robot-host" in res.output
     res = invoke("restore", "--world", "ros")
     assert res.exit_code == 2 and "ROS 2" in res.output
+    # a motion handling the metric cannot take: refused before any device opens
+    res = invoke("restore", "--motion", "displacement")
+    assert res.exit_code == 2 and "motion: needs metric" in res.output
+    res = invoke("calibrate", "--metric", "tracked", "--normalise-amplitude")
+    assert res.exit_code == 2 and "normalise_amplitude: needs metric 'lockin'" in res.output
 
 
 @pytest.mark.slow

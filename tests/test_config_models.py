@@ -119,3 +119,30 @@ def test_documented_json_schema_is_current():
     assert restore["additionalProperties"] is False and "required" not in restore
     assert restore["properties"]["limits"] == {"$ref": "#/$defs/SafetyLimits"}
     assert restore["properties"]["trim"]["exclusiveMaximum"] == 0.5
+
+
+def test_motion_and_amplitude_normalisation_reach_the_measurement():
+    from vibalign.control import measure_settings
+    from vibalign.energy import MeasureSettings
+
+    cfg = RestoreConfig(metric="lockin", motion="displacement", normalise_amplitude=True)
+    s = measure_settings(cfg)
+    assert (s.metric, s.motion, s.normalise) == ("lockin", "displacement", True)
+    # the replay reads the same settings back from the session's stored config
+    assert MeasureSettings.from_config(cfg.to_dict()) == s
+    assert RestoreConfig.from_dict(cfg.to_dict()) == cfg
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "start"),
+    [
+        ({"motion": "rigid"}, "motion: needs metric 'tracked' or 'lockin'"),
+        ({"metric": "tracked", "motion": "displacement"}, "motion: 'displacement' needs"),
+        ({"metric": "tracked", "normalise_amplitude": True}, "normalise_amplitude: needs"),
+        ({"metric": "lockin", "motion": "warp"}, "motion: Input should be"),
+    ],
+)
+def test_motion_combinations_one_line(kwargs, start):
+    with pytest.raises(ConfigError) as exc:
+        RestoreConfig(**kwargs)
+    assert str(exc.value).startswith(start) and "\n" not in str(exc.value)

@@ -81,3 +81,17 @@ BandOption = Annotated[
     tuple[float, float],
     typer.Option("--band", help="Frequency band LO HI in Hz (open interval)."),
 ]
+MotionOption = Annotated[
+    str | None,
+    typer.Option(
+        "--motion",
+        help="Tissue-motion handling of --metric tracked/lockin: rigid, or displacement "
+        "(lockin: keeps the energy under a heartbeat-like motion).",
+    ),
+]
+NormaliseOption = Annotated[
+    bool,
+    typer.Option(
+        "--normalise-amplitude", help="--metric lockin: divide out the motor's measured amplitude."
+    ),
+]

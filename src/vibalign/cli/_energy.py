@@ -9,7 +9,16 @@ from typing import Annotated
 import typer
 
 from .._errors import InputError
-from ._common import RECORDING_HELP, BandOption, FpsOption, echo_json, user_errors, warn
+from ._common import (
+    RECORDING_HELP,
+    BandOption,
+    FpsOption,
+    MotionOption,
+    NormaliseOption,
+    echo_json,
+    user_errors,
+    warn,
+)
 
 __all__ = ["energy", "register"]
 
@@ -165,6 +174,8 @@ def energy(
             help="Motor readback CSV t,angle_deg (s on the frames' clock) for --metric lockin.",
         ),
     ] = None,
+    motion: MotionOption = None,
+    normalise: NormaliseOption = False,
     live: Annotated[
         str | None,
         typer.Option(
@@ -201,6 +212,7 @@ def energy(
     from ..energy import (
         METHODS,
         EnergyEstimate,
+        MeasureSettings,
         StreamingEnergy,
         bandpass_energy,
         energy_metric,
@@ -221,6 +233,10 @@ def energy(
         array_module(device)  # CuPy and a GPU are there, or one line saying what is missing
     if metric_name == "lockin" and reference is None and live is None:
         raise InputError("--metric lockin needs --reference FILE.csv (the motor readback)")
+    if (motion is not None or normalise) and live is not None:
+        raise InputError("--motion and --normalise-amplitude apply to a recording, not --live")
+    # one error line for a combination the metric cannot take (motion with paper, ...)
+    MeasureSettings(metric=metric_name, motion=motion, normalise=normalise)
     if metric_name == "tracked" and reference is not None:
         raise InputError(
             "--metric tracked estimates the frequency from the frames and takes no "
@@ -293,6 +309,8 @@ def energy(
             reference=ref,
             timestamps=ts if ts is not None else None,
             inclusive=inclusive,
+            motion=motion,
+            normalise=normalise,
         )
 
     if ref is not None and times is None:

@@ -11,7 +11,7 @@ from typing import Annotated
 
 import typer
 
-from ._common import echo_json, fail, user_errors, warn
+from ._common import MotionOption, NormaliseOption, echo_json, fail, user_errors, warn
 
 __all__ = ["register"]
 
@@ -131,6 +131,8 @@ def register(app: typer.Typer) -> None:
                 "frequency) or lockin (the motor's phase from the vibrator's readback).",
             ),
         ] = None,
+        motion: MotionOption = None,
+        normalise: NormaliseOption = False,
         robot_host: Annotated[str | None, typer.Option("--robot-host", help="UR: address.")] = None,
         capture: Annotated[
             str | None,
@@ -168,6 +170,8 @@ def register(app: typer.Typer) -> None:
             cfg = cfg.replace(strategy=strategy)
         if metric:
             cfg = cfg.replace(metric=metric)
+        if motion or normalise:
+            cfg = cfg.replace(motion=motion, normalise_amplitude=normalise)
         if pixel_mm is not None:
             cfg = cfg.replace(pixel_mm=pixel_mm)
         if world != "sim" and (offset_mm or rotation_deg):
@@ -273,6 +277,8 @@ def register(app: typer.Typer) -> None:
                 "frequency) or lockin (the motor's phase from the vibrator's readback).",
             ),
         ] = "paper",
+        motion: MotionOption = None,
+        normalise: NormaliseOption = False,
         robot_host: Annotated[str | None, typer.Option("--robot-host", help="UR: address.")] = None,
         capture: Annotated[str | None, typer.Option("--capture", help="UR: frame grabber.")] = None,
         vibrator: Annotated[str | None, typer.Option("--vibrator", help="UR: vibrator.")] = None,
@@ -291,6 +297,8 @@ def register(app: typer.Typer) -> None:
                 raise InputError(
                     f"--offsets: expected numbers like -2,-1,0,1,2; got {offsets!r}"
                 ) from None
+        # the settings checked before any device opens
+        base = RestoreConfig(axis=axis, metric=metric, motion=motion, normalise_amplitude=normalise)
         w = open_world(
             world, seed=seed, preset=preset, robot_host=robot_host, capture=capture,
             vibrator=vibrator,
@@ -303,7 +311,7 @@ def register(app: typer.Typer) -> None:
                 axis=axis,
                 offsets=offs,
                 repeats=repeats,
-                config=RestoreConfig(axis=axis, metric=metric),
+                config=base,
                 sleep=w.sleep,
             )
             if result.config.axis.value == "both" and w.sim is not None:

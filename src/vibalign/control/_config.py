@@ -13,6 +13,7 @@ from .._errors import ConfigError
 from .._safety import SafetyLimits, clip_move
 from .._settings import Settings
 from .._types import Axis
+from ..energy import AMPLITUDE_EXPONENT
 
 __all__ = ["STRATEGIES", "RestoreConfig", "SafetyLimits", "clip_move"]
 
@@ -165,6 +166,20 @@ class RestoreConfig(Settings):
         in the frames) or ``lockin`` (demodulated at the motor's phase from
         :meth:`Vibrator.readback`; needs a vibrator that reports its angle).  See
         docs/energy.md.
+    motion : {None, "rigid", "displacement"}
+        Tissue-motion handling of the ``tracked``/``lockin`` energy
+        (:func:`vibalign.energy.vibration_energy`): ``"displacement"`` (``lockin`` only)
+        resolves each pixel's response by the measured in-plane displacement, so a
+        heartbeat-like motion does not cancel the lock-in energy (docs/energy.md).
+    normalise_amplitude : bool
+        ``lockin`` only: scale E by (10 deg / the motor's measured amplitude) to the power
+        ``amplitude_exponent``, so that a motor whose amplitude wanders does not move the
+        metric (a constant factor at another nominal amplitude: the controller compares
+        energies, it does not read them absolutely).
+    amplitude_exponent : float
+        Exponent of that normalisation; the default is the measured
+        :data:`vibalign.energy.AMPLITUDE_EXPONENT` (calibrate your own with
+        :func:`vibalign.energy.calibrate_amplitude_exponent`).
     repeat_cv : float
         Window-to-window coefficient of variation of E_avg at one pose (motor jitter,
         tissue motion, noise); :func:`~vibalign.control.calibrate` measures it from
@@ -262,6 +277,9 @@ class RestoreConfig(Settings):
     roi: _Roi | None = None
     trim: Annotated[float, Field(ge=0, lt=0.5, allow_inf_nan=False)] = 0.0
     metric: Literal["paper", "tracked", "lockin"] = "paper"
+    motion: Literal["rigid", "displacement"] | None = None
+    normalise_amplitude: bool = False
+    amplitude_exponent: Annotated[float, Field(ge=0, allow_inf_nan=False)] = AMPLITUDE_EXPONENT
     repeat_cv: _NonNegative = 0.01
     landscape_cv: _NonNegative = 0.02
     floor_uncertainty: _NonNegative = 0.5
@@ -314,6 +332,16 @@ class RestoreConfig(Settings):
 
     @model_validator(mode="after")
     def _within_limits(self) -> RestoreConfig:
+        if self.motion is not None and self.metric == "paper":
+            raise ConfigError(
+                "motion: needs metric 'tracked' or 'lockin' (the paper metric is eqs. 1-2 as is)"
+            )
+        if self.motion == "displacement" and self.metric != "lockin":
+            raise ConfigError("motion: 'displacement' needs metric 'lockin' (the motor readback)")
+        if self.normalise_amplitude and self.metric != "lockin":
+            raise ConfigError(
+                "normalise_amplitude: needs metric 'lockin' (the amplitude from the readback)"
+            )
         if self.min_step > self.max_step:
             raise ConfigError(f"min_step: {self.min_step} is larger than max_step {self.max_step}")
         first = self.axis.single[0]  # axis "both": the one-unit fields are the translation's

@@ -68,6 +68,9 @@ def measure_settings(config: RestoreConfig) -> MeasureSettings:
         noise_band=config.noise_band,
         window=config.window_frames,
         metric=config.metric,
+        motion=config.motion,
+        normalise=config.normalise_amplitude,
+        amplitude_exponent=config.amplitude_exponent,
     )
 
 

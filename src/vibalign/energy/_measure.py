@@ -119,7 +119,8 @@ class MeasureSettings:
             window=config.get("window_frames", defaults.window),
             metric=config.get("metric", defaults.metric),
             motion=config.get("motion", defaults.motion),
-            normalise=config.get("normalise", defaults.normalise),
+            # a recording's settings say "normalise", a RestoreConfig "normalise_amplitude"
+            normalise=config.get("normalise", config.get("normalise_amplitude", False)),
             amplitude_exponent=config.get("amplitude_exponent", defaults.amplitude_exponent),
         )
 
