@@ -429,8 +429,16 @@ def _extent(heat, est, pixel_mm):
 
 #: Lateral bins (mm) of the shaft's energy profile, and half the band across the shaft
 #: (mm) whose mean energy each bin takes.
-PROFILE_BIN_MM = 3.0
+PROFILE_BIN_MM = 1.5
 PROFILE_BAND_MM = 1.5
+#: A bin enters a window's profile when the segment runs at least this fraction of the
+#: bin's width within it (length along the line: a steep shaft crosses a bin's lateral
+#: width in a longer stretch; an end bin barely reached takes its energy from the few
+#: pixels by the tip or the image edge, an outlier), and the fit when at least this
+#: fraction of the windows with a profile (and 3) saw it.  (Measured on tuning draws:
+#: counting lateral cover instead dropped the end bins of steep shafts and did worse.)
+PROFILE_MIN_COVER = 0.9
+PROFILE_MIN_SEEN = 0.5
 
 
 def shaft_profile(heatmap, *, pixel_mm: float | None) -> tuple[tuple[float, float], ...] | None:
@@ -469,7 +477,7 @@ def _profile(heat, est, pixel_mm):
     out = []
     for b in np.unique(k):
         sel = k == b
-        if sel.sum() * float(pixel_mm) >= 0.5 * PROFILE_BIN_MM:  # at least half a bin
+        if sel.sum() * float(pixel_mm) >= PROFILE_MIN_COVER * PROFILE_BIN_MM:  # along the line
             out.append((float(b * PROFILE_BIN_MM), float(along[sel].mean())))
     return tuple(out) if len(out) >= 2 else None
 
@@ -597,7 +605,7 @@ def fit_profile(
     if len({(round(a, 6), round(b, 6)) for a, b in zip(y, r, strict=True)}) < 4:
         return None
     seen = np.sum(np.isfinite(table), axis=0)
-    keep = seen >= 3
+    keep = seen >= max(3.0, PROFILE_MIN_SEEN * table.shape[0])
     if keep.sum() < 2 or not (width > 0):
         return None
     bins, table = bins[keep], table[:, keep]
