@@ -187,3 +187,31 @@ def test_combined_restore_on_drawn_small_worlds_brings_the_translation_back():
         ok_mm += abs(t["offset_mm"]) < 0.35
         better_deg += abs(t["rotation_deg"]) < max(abs(th), 2.0)
     assert ok_mm >= 4 and better_deg >= 3
+
+
+def test_fit_profile_leaves_out_a_bin_few_windows_saw():
+    """An end bin reached by few windows (its energy from the pixels by the tip or the
+    image edge: an outlier) does not enter the fit."""
+    from vibalign.control._combined import fit_profile
+
+    rng = np.random.default_rng(13)
+    bins = np.arange(-18.0, 4.1, 1.5)
+    errors = []
+    for _ in range(10):
+        cy, cr = rng.uniform(-3, 3), rng.uniform(-12.5, 12.5)
+        floors, amps = rng.uniform(100, 300, bins.size), rng.uniform(800, 2000, bins.size)
+        y, r = rng.uniform(-4, 4, 10), rng.uniform(-15, 15, 10)
+        profiles = []
+        for i, (yi, ri) in enumerate(zip(y, r, strict=True)):
+            d = (yi - cy) * np.cos(np.radians(cr))
+            g = np.exp(-((d + bins * np.sin(np.radians(ri - cr))) ** 2) / (2 * 1.4**2))
+            e = (floors + amps * g) * (1 + 0.02 * rng.standard_normal(bins.size))
+            prof = list(zip(bins.tolist(), e.tolist(), strict=True))
+            if i < 4:  # 4 of 10 windows reach a bin beyond the tip, with wild energies
+                prof.append((6.0, float(rng.uniform(2000, 8000))))
+            profiles.append(tuple(prof))
+        f = fit_profile(y, r, profiles, width=1.4)
+        assert 6.0 not in f.bins
+        errors.append((abs(f.center_mm - cy), abs(f.center_deg - cr)))
+    err = np.array(errors)
+    assert np.sum((err[:, 0] < 0.1) & (err[:, 1] < 0.5)) >= 9
