@@ -230,14 +230,19 @@ def replay_session(path: str | os.PathLike, *, config=None) -> ReplayReport:
             "done": bool(command.done),
             "status": command.status,
         }
-        report.decisions.append(d)
-        if d["move_recorded"] != d["move_replayed"] or (
-            states[i] and d["state_recorded"] != d["state_replayed"]
-        ):
-            report.decision_differences.append(d)
+        _compare(report, d)
         done = bool(command.done)
     report.decisions_match = not report.decision_differences
     return report
+
+
+def _compare(report: ReplayReport, d: dict) -> None:
+    """Keep one replayed decision; a difference when the move (or a recorded state) differs."""
+    report.decisions.append(d)
+    if d["move_recorded"] != d["move_replayed"] or (
+        d["state_recorded"] and d["state_recorded"] != d["state_replayed"]
+    ):
+        report.decision_differences.append(d)
 
 
 def _replay_combined(report: ReplayReport, cfg, energies, positions, states, records) -> None:
@@ -284,11 +289,7 @@ def _replay_combined(report: ReplayReport, cfg, energies, positions, states, rec
             "done": bool(command.done),
             "status": command.status,
         }
-        report.decisions.append(d)
-        if d["move_recorded"] != d["move_replayed"] or (
-            states[i] and d["state_recorded"] != d["state_replayed"]
-        ):
-            report.decision_differences.append(d)
+        _compare(report, d)
         done = bool(command.done)
     report.decisions_match = not report.decision_differences
 
