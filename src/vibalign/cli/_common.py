@@ -47,6 +47,11 @@ def user_errors(func: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
+def progress_log(quiet: bool) -> Callable[[str], None] | None:
+    """A long run's progress lines on stderr (stdout keeps the result); None when quiet."""
+    return None if quiet else (lambda m: print(m, file=sys.stderr))
+
+
 def echo_json(obj: Any) -> None:
     """Print exactly one JSON object on stdout (NaN and inf become null)."""
     sys.stdout.write(json.dumps(json_safe(obj), allow_nan=False) + "\n")

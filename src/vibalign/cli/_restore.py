@@ -11,7 +11,15 @@ from typing import Annotated
 
 import typer
 
-from ._common import MotionOption, NormaliseOption, echo_json, fail, user_errors, warn
+from ._common import (
+    MotionOption,
+    NormaliseOption,
+    echo_json,
+    fail,
+    progress_log,
+    user_errors,
+    warn,
+)
 
 __all__ = ["register"]
 
@@ -454,7 +462,7 @@ def register(app: typer.Typer) -> None:
             preset=preset,
             seed=seed,
             out=out,
-            log=None if json_out else (lambda m: print(m, file=sys.stderr)),
+            log=progress_log(json_out),
             axes=tuple(axis) if axis else ("translation", "rotation"),
             geometry=geometry,
             scheduler=scheduler,
@@ -502,7 +510,7 @@ def register(app: typer.Typer) -> None:
             seed=seed,
             baselines=baselines,
             out=out,
-            log=None if json_out else (lambda m: print(m, file=sys.stderr)),
+            log=progress_log(json_out),
             scheduler=scheduler,
         )
         keys = ("translation", "rotation", "positions_mean", "trials", "baselines")

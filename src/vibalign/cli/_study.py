@@ -10,7 +10,7 @@ from typing import Annotated
 import typer
 
 from .._errors import InputError
-from ._common import echo_json, user_errors
+from ._common import echo_json, progress_log, user_errors
 
 __all__ = ["register", "study"]
 
@@ -68,7 +68,7 @@ def study(
         strategy=strategy,
         workers=workers,
         scheduler=scheduler,
-        log=None if json_out else (lambda m: print(m, file=sys.stderr)),
+        log=progress_log(json_out),
     )
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "study.json").write_text(json.dumps(result, indent=1, default=list) + "\n")
