@@ -855,6 +855,61 @@ def combined_fit(state: CombinedState) -> RidgeFit | ProfileFit | None:
     )
 
 
+def centres_covariance(fit: RidgeFit | ProfileFit) -> np.ndarray:
+    """The (2, 2) covariance of the fit's centres, (mm, deg)."""
+    cov = np.asarray(fit.covariance, float)
+    k = 2 if isinstance(fit, RidgeFit) else 0
+    return cov[k : k + 2, k : k + 2]
+
+
+def shaft_sd(fit: RidgeFit | ProfileFit, shaft: tuple[float, float]) -> tuple[float, float]:
+    """Standard deviations (mm) of the distance of the imaged shaft's two ends from the
+    image plane, with the probe at the fit's estimate.
+
+    At the estimate, the end at lateral ``x`` lies ``-(dc_y cos c_r + x dc_r)`` off the
+    plane for errors ``(dc_y, dc_r)`` of the centres (``dc_r`` in radians), so its
+    variance is the centres' covariance projected on ``(cos c_r, x)``.  Along the ridge
+    (a turn about the shaft's middle) both ends move little: the needle is in the plane
+    though the rotation is uncertain.
+    """
+    cov = centres_covariance(fit)
+    out = []
+    for x in shaft:
+        g = np.array([math.cos(math.radians(fit.center_deg)), float(x) * math.pi / 180.0])
+        out.append(float(math.sqrt(max(g @ cov @ g, 0.0))))
+    return out[0], out[1]
+
+
+def _shaft_anchor(cfg: RestoreConfig, st: CombinedState, p) -> tuple[float, float] | None:
+    """The next pose around the window that saw the shaft best, while too few windows
+    saw it for the profile model (the E_avg fallback is then all there is, and under
+    noise and tissue motion E_avg can be nearly flat over the whole range: following
+    it ran the probe 10-30 deg away in realistic tuning runs, while the one window that
+    located the shaft had the plane within a millimetre of the needle).
+
+    The pattern is the opening design's, centred on that window (the one whose profile
+    is brightest); a pose already seen is skipped, and so is one the budget cannot
+    take.  ``None`` when no window saw the shaft or the pattern is exhausted.
+    """
+    seen = [(max(e for _, e in prof), i) for i, prof in enumerate(st.profiles) if prof]
+    if not seen:
+        return None
+    a = st.history[max(seen)[1]]
+    ft, fr = cfg.flank, cfg.rotation_flank
+    best, cost = None, math.inf
+    for dy, dr in _design(cfg, st.shaft)[1:]:
+        x = _inside_travel(cfg, (a[0] + dy, a[1] + dr))
+        if any(math.hypot((x[0] - v[0]) / ft, (x[1] - v[1]) / fr) < REPEAT_RADIUS
+               for v in st.history):  # fmt: skip
+            continue
+        n = max(_windows(cfg, p, x), 1)
+        if st.iteration + n + 1 > cfg.combined_positions:
+            continue
+        if n < cost:
+            best, cost = x, n
+    return best
+
+
 def combined_step(
     state: CombinedState, observation: CombinedObservation
 ) -> tuple[CombinedState, CombinedCommand]:
@@ -939,6 +994,11 @@ def combined_step(
     c = _inside_travel(cfg, (fit.center_mm, fit.center_deg))
     st = dataclasses.replace(st, estimate=c)
     used = st.iteration
+    if isinstance(fit, RidgeFit) and cfg.combined_model == "profile":
+        anchor = _shaft_anchor(cfg, st, p)
+        if anchor is not None:  # too few windows saw the shaft: look around where one did
+            new = dataclasses.replace(st, phase="anchor")
+            return new, CombinedCommand(*_towards(cfg, p, anchor), note="shaft anchor")
     z = cfg.confidence_z
     ft, fr = cfg.flank, cfg.rotation_flank
 
@@ -947,6 +1007,8 @@ def combined_step(
 
     near = min(dist(c, (v[0], v[1])) for v in h)
     tight = z * fit.sd_mm <= cfg.peak_tolerance and z * fit.sd_deg <= cfg.rotation_tolerance
+    if not tight and cfg.shaft_tolerance is not None and st.shaft is not None:
+        tight = z * max(shaft_sd(fit, st.shaft)) <= cfg.shaft_tolerance
     if tight and near <= 1.0:
         return done("converged", "to estimate", c)
     if used >= cfg.max_iterations:

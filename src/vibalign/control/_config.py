@@ -234,6 +234,12 @@ class RestoreConfig(Settings):
         would overrun it the probe goes to the estimate and the run ends with status
         ``"budget"`` (when the estimate moves on the way, the final move can cost one
         window more).
+    shaft_tolerance : float or None
+        Axis "both": the run also converges when the half-width of the interval of the
+        imaged shaft's distance from the image plane, at both of its ends, is below this
+        (mm): the needle is in the plane though the rotation about the probe's axis may
+        still be uncertain (a short, steep shaft; docs/algorithm.md).  ``None``: only
+        ``peak_tolerance`` and ``rotation_tolerance`` end the run.
     pixel_mm : float or None
         Axis "both": lateral pixel size (mm) of the image, to place the imaged shaft
         (from :func:`~vibalign.energy.locate_needle`) along the probe's array; the
@@ -243,6 +249,10 @@ class RestoreConfig(Settings):
         Axis "both": relative standard deviation of the energy of one lateral bin of the
         shaft's profile (a few hundred pixels of speckle and the landscape's bumps);
         the fit inflates it by the reduced chi-square when the residuals say more.
+        0.18: the bins' residual about the model at the true centre, measured on
+        simulated tuning draws (17-19 %, spatial: it hardly changes from window to
+        window at one pose, and it is nearly independent from bin to bin); it also sets
+        how much a candidate window is predicted to narrow the intervals.
     combined_model : {"profile", "ridge"}
         Axis "both": the model fitted to the windows: ``"profile"`` (the heatmap's energy
         along the shaft, per lateral bin) or ``"ridge"`` (E_avg only, with the shaft's
@@ -303,8 +313,9 @@ class RestoreConfig(Settings):
     min_step_deg: _Positive = 0.2
     rotation_tolerance: _Positive = 0.8
     combined_positions: Annotated[int, Field(ge=7)] = 14
+    shaft_tolerance: _Positive | None = None
     pixel_mm: _Positive | None = None
-    profile_cv: _Positive = 0.05
+    profile_cv: _Positive = 0.18
     combined_model: Literal["profile", "ridge"] = "profile"
     limits: Annotated[SafetyLimits, Field(strict=False)] = Field(default_factory=SafetyLimits)
 
