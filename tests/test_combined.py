@@ -215,3 +215,86 @@ def test_fit_profile_leaves_out_a_bin_few_windows_saw():
         errors.append((abs(f.center_mm - cy), abs(f.center_deg - cr)))
     err = np.array(errors)
     assert np.sum((err[:, 0] < 0.1) & (err[:, 1] < 0.5)) >= 9
+
+
+def _profiles(rng, bins, cy, cr, y, r, cv):
+    floors, amps = rng.uniform(100, 300, bins.size), rng.uniform(800, 2000, bins.size)
+    out = []
+    for yi, ri in zip(y, r, strict=True):
+        d = (yi - cy) * np.cos(np.radians(cr))
+        g = np.exp(-((d + bins * np.sin(np.radians(ri - cr))) ** 2) / (2 * 1.4**2))
+        e = (floors + amps * g) * (1 + cv * rng.standard_normal(bins.size))
+        out.append(tuple(zip(bins.tolist(), e.tolist(), strict=True)))
+    return out
+
+
+def test_rotation_prior_holds_a_flat_ridge_and_leaves_a_pinned_rotation():
+    """A short steep shaft far beside the centre line under bin noise: the rotation is
+    poorly observable along the ridge, and the prior draws the estimate towards the
+    start and narrows it; a long shaft pins the rotation and the prior hardly moves it."""
+    from vibalign.control._combined import fit_profile
+
+    rng = np.random.default_rng(21)
+    short, long_ = np.arange(-19.5, -12.9, 1.5), np.arange(-18.0, 15.1, 1.5)
+    shrunk = moved = 0
+    err_free, err_prior = [], []
+    n = 10
+    for _ in range(n):
+        cy, cr = rng.uniform(-2, 2), rng.uniform(-6, 6)
+        y, r = rng.uniform(-3, 3, 8), rng.uniform(-8, 8, 8)
+        kw = {"width": 1.4, "profile_cv": 0.18}
+        prof = _profiles(rng, short, cy, cr, y, r, 0.18)
+        free = fit_profile(y, r, prof, **kw)
+        prior = fit_profile(y, r, prof, rotation_prior_sd=10.0, **kw)
+        shrunk += abs(prior.center_deg) <= abs(free.center_deg) + 1e-6
+        assert prior.sd_deg <= free.sd_deg + 1e-9
+        err_free.append(abs(free.center_deg - cr))
+        err_prior.append(abs(prior.center_deg - cr))
+        prof = _profiles(rng, long_, cy, cr, y, r, 0.05)
+        a = fit_profile(y, r, prof, width=1.4)
+        b = fit_profile(y, r, prof, width=1.4, rotation_prior_sd=10.0)
+        moved += abs(a.center_deg - b.center_deg) > 0.05
+    assert shrunk >= 9 and moved <= 1
+    assert np.mean(err_prior) <= np.mean(err_free)
+
+
+def test_shaft_sd_is_small_along_the_ridge_and_large_across_it():
+    from vibalign.control._combined import RidgeFit, shaft_sd
+
+    def fit(cov2):
+        cov = np.eye(5)
+        cov[2:4, 2:4] = cov2
+        return RidgeFit(0.4, -3.0, 0.0, 0.0, 10.0, 100.0, 1.4, 1.0, (-20.0, -13.0), cov)
+
+    # a turn of 1 deg about x = -16.5 moves the pivot by 16.5 sin(1 deg) = 0.288 mm
+    k = 16.5 * np.pi / 180
+    along = np.array([[k * k, k], [k, 1.0]]) * 4.0  # 2 deg sd, perfectly along the ridge
+    ends = shaft_sd(fit(along), (-20.0, -13.0))
+    assert max(ends) < 0.13 and max(ends) == pytest.approx(2 * 3.5 * np.pi / 180, rel=0.02)
+    across = np.diag([0.3**2, 1e-8])  # 0.3 mm of pure translation: both ends 0.3 mm off
+    off = 0.3 * np.cos(np.radians(3.0))  # the pivot moves along the elevation axis
+    assert shaft_sd(fit(across), (-20.0, -13.0)) == pytest.approx((off, off), rel=1e-3)
+
+
+def test_combined_step_looks_around_the_one_window_that_saw_the_shaft():
+    """When too few windows located the shaft for the profile model, the next window is
+    around the one that did, not wherever the E_avg model points."""
+    cfg = RestoreConfig(axis="both", width=1.4, floor_fraction=0.15, pixel_mm=0.16)
+    state, p = initial_combined_state(cfg), (0.0, 0.0)
+    prof = tuple((float(x), 500.0 + 10 * x) for x in np.arange(-18.0, 4.1, 1.5))
+    notes = []
+    for i in range(7):
+        saw = i == 3  # only the fourth opening window sees the shaft
+        obs = CombinedObservation(
+            1000.0 + 5 * i, p[0], p[1], noise_floor=2.0,
+            shaft_mm=SHAFT if saw else None, profile=prof if saw else None,
+        )  # fmt: skip
+        state, cmd = combined_step(state, obs)
+        notes.append(cmd.note)
+        if i == 4:
+            seen = state.history[3]
+        p = (p[0] + cmd.move_mm, p[1] + cmd.move_deg)
+        if i >= 4:
+            dist = np.hypot((p[0] - seen[0]) / cfg.flank, (p[1] - seen[1]) / cfg.rotation_flank)
+            assert cmd.note == "shaft anchor" and dist <= 1.5
+    assert notes[:4] == ["design"] * 4  # the opening design is not changed

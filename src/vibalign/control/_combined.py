@@ -222,6 +222,7 @@ def fit_ridge(
     floor_prior_sd: float = 0.15,
     reach_mm: float = 10.0,
     reach_deg: float = 20.0,
+    rotation_prior_sd: float | None = None,
 ) -> RidgeFit | None:
     """Fit the two-dimensional attenuation model to every window, weighted.
 
@@ -239,6 +240,9 @@ def fit_ridge(
     reach_mm, reach_deg : float
         The centres are looked for within these distances of the start (the travel
         limits).
+    rotation_prior_sd : float or None
+        Standard deviation (deg) of a Gaussian prior on ``center_deg`` about the start
+        (``RestoreConfig.rotation_prior_sd``); ``None``: none.
 
     Returns
     -------
@@ -287,7 +291,7 @@ def fit_ridge(
     flo = np.clip(np.where(np.isfinite(flo), flo, 0.0), 0.0, None)
     res = flo[..., None] + amp[..., None] * m - e
     cost = (wts * res * res).sum(-1)
-    cost = np.where(amp > 0, cost, np.inf)
+    cost = np.where(amp > 0, cost, np.inf) + _prior_cost(cr, rotation_prior_sd)
     if not np.isfinite(cost).any():
         return None
     starts = _local_minima(cost, _STARTS)
@@ -297,6 +301,8 @@ def fit_ridge(
 
     def residuals(p):
         out = [(_model(p, y, r, shaft) - e) / s]
+        if rotation_prior_sd is not None:
+            out.append(np.array([p[3] / rotation_prior_sd]))
         if w_sd > 0:
             out.append(np.array([(p[4] - width) / w_sd]))
         if floor_fraction is not None:
@@ -324,6 +330,8 @@ def fit_ridge(
     info = jac.T @ jac
     if w_sd > 0:
         info[4, 4] += 1.0 / w_sd**2
+    if rotation_prior_sd is not None:
+        info[3, 3] += 1.0 / rotation_prior_sd**2
     else:
         info[4, 4] = 1.0
     if floor_fraction is not None:  # the floor prior's row, linearised
@@ -333,6 +341,7 @@ def fit_ridge(
     cov = _inverse(info)
     rr = (_model(p, y, r, shaft) - e) / s
     n_priors = (1 if w_sd > 0 else 0) + (1 if floor_fraction is not None else 0)
+    n_priors += 1 if rotation_prior_sd is not None else 0
     dof = y.size - (5 if w_sd > 0 else 4) + n_priors
     chi2_red = float(np.sum(rr * rr) / dof) if dof > 0 else math.nan
     cov = cov * (max(1.0, chi2_red) if math.isfinite(chi2_red) else 1.0)
@@ -348,6 +357,11 @@ def fit_ridge(
         shaft=shaft,
         covariance=cov,
     )
+
+
+def _prior_cost(cr, sd: float | None):
+    """The rotation prior's term of the fit's cost (0 without a prior)."""
+    return 0.0 if sd is None else (np.asarray(cr, float) / sd) ** 2
 
 
 def _grid_basis(y, r, cy, cr, width, shaft) -> np.ndarray:
@@ -564,6 +578,7 @@ def fit_profile(
     profile_cv: float = 0.05,
     reach_mm: float = 10.0,
     reach_deg: float = 20.0,
+    rotation_prior_sd: float | None = None,
 ) -> ProfileFit | None:
     """Fit the per-bin model (:class:`ProfileFit`) to the windows' shaft profiles.
 
@@ -582,6 +597,8 @@ def fit_profile(
         chi-square when the residuals say more.
     reach_mm, reach_deg : float
         The centres are looked for within these distances of the start.
+    rotation_prior_sd : float or None
+        As for :func:`fit_ridge`.
 
     Returns
     -------
@@ -637,12 +654,14 @@ def fit_profile(
     gr = np.arange(lr, hr + 1e-9, _GRID_STEP[1])
     cy, cr = np.meshgrid(gy, gr, indexing="ij")
     _, _, res = project(shapes(cy, cr, width))
-    cost = (res * res).sum(axis=(-1, -2))
+    cost = (res * res).sum(axis=(-1, -2)) + _prior_cost(cr, rotation_prior_sd)
     starts = _local_minima(cost, _STARTS)
     w_sd = width_prior_cv * width
 
     def residuals(p):
         out = [project(shapes(p[0], p[1], p[2]))[2].ravel()[mask.ravel()]]
+        if rotation_prior_sd is not None:
+            out.append(np.array([p[1] / rotation_prior_sd]))
         if w_sd > 0:
             out.append(np.array([(p[2] - width) / w_sd]))
         return np.concatenate(out)
@@ -670,6 +689,7 @@ def fit_profile(
     cov = _inverse(info)
     n_obs = int(mask.sum())
     dof = n_obs - (2 * bins.size + (3 if w_sd > 0 else 2)) + (1 if w_sd > 0 else 0)
+    dof += 1 if rotation_prior_sd is not None else 0
     chi2_red = float(np.sum(res * res) / dof) if dof > 0 else math.nan
     cov = cov * (max(1.0, chi2_red) if math.isfinite(chi2_red) else 1.0)
     return ProfileFit(
@@ -835,6 +855,7 @@ def combined_fit(state: CombinedState) -> RidgeFit | ProfileFit | None:
             profile_cv=cfg.profile_cv,
             reach_mm=cfg.limits.max_travel_mm,
             reach_deg=cfg.limits.max_travel_deg,
+            rotation_prior_sd=cfg.rotation_prior_sd,
         )
     )
     if fit is not None:
@@ -852,6 +873,7 @@ def combined_fit(state: CombinedState) -> RidgeFit | ProfileFit | None:
         floor_prior_sd=cfg.floor_prior_sd,
         reach_mm=cfg.limits.max_travel_mm,
         reach_deg=cfg.limits.max_travel_deg,
+        rotation_prior_sd=cfg.rotation_prior_sd,
     )
 
 

@@ -240,6 +240,12 @@ class RestoreConfig(Settings):
         (mm): the needle is in the plane though the rotation about the probe's axis may
         still be uncertain (a short, steep shaft; docs/algorithm.md).  ``None``: only
         ``peak_tolerance`` and ``rotation_tolerance`` end the run.
+    rotation_prior_sd : float or None
+        Axis "both": standard deviation (deg) of a Gaussian prior on the aligned pose's
+        rotation, centred on the start (the probe was aligned before it drifted).  Where
+        the windows pin the rotation (sd well under a degree) it changes nothing; along
+        a flat ridge (a short, steep shaft under noise) it keeps the estimate from
+        wandering to the travel limit.  ``None``: no prior.
     pixel_mm : float or None
         Axis "both": lateral pixel size (mm) of the image, to place the imaged shaft
         (from :func:`~vibalign.energy.locate_needle`) along the probe's array; the
@@ -314,6 +320,7 @@ class RestoreConfig(Settings):
     rotation_tolerance: _Positive = 0.8
     combined_positions: Annotated[int, Field(ge=7)] = 14
     shaft_tolerance: _Positive | None = None
+    rotation_prior_sd: _Positive | None = None
     pixel_mm: _Positive | None = None
     profile_cv: _Positive = 0.18
     combined_model: Literal["profile", "ridge"] = "profile"
