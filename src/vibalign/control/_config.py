@@ -245,7 +245,9 @@ class RestoreConfig(Settings):
         rotation, centred on the start (the probe was aligned before it drifted).  Where
         the windows pin the rotation (sd well under a degree) it changes nothing; along
         a flat ridge (a short, steep shaft under noise) it keeps the estimate from
-        wandering to the travel limit.  ``None``: no prior.
+        wandering to the travel limit.  10 deg (half the default rotation travel,
+        ``limits.max_travel_deg``): measured on a realistic tuning draw, it took the
+        rotation's worst error from 9.7 to 4.2 deg.  ``None``: no prior.
     pixel_mm : float or None
         Axis "both": lateral pixel size (mm) of the image, to place the imaged shaft
         (from :func:`~vibalign.energy.locate_needle`) along the probe's array; the
@@ -320,7 +322,7 @@ class RestoreConfig(Settings):
     rotation_tolerance: _Positive = 0.8
     combined_positions: Annotated[int, Field(ge=7)] = 14
     shaft_tolerance: _Positive | None = None
-    rotation_prior_sd: _Positive | None = None
+    rotation_prior_sd: _Positive | None = 10.0
     pixel_mm: _Positive | None = None
     profile_cv: _Positive = 0.18
     combined_model: Literal["profile", "ridge"] = "profile"
