@@ -12,7 +12,8 @@ calibrations, its per-trial runner).  SIMULATION.  Writes
 
     PYTHONPATH=src .venv/bin/python benchmarks/bench_combined_tradeoff.py \
         --trials 10 --seed 404 --workers 2 \
-        --variants 'default={}' 'shaft={"shaft_tolerance": 0.25}' 'budget9={"combined_positions": 9}'
+        --variants 'default={}' 'shaft={"shaft_tolerance": 0.25}' \
+        'budget9={"combined_positions": 9}'
 """
 
 from __future__ import annotations
@@ -40,8 +41,12 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--seed", type=int, default=404)
     ap.add_argument("--preset", default="default")
-    ap.add_argument("--variants", nargs="+", default=["default={}"],
-                    help="NAME=JSON: RestoreConfig settings over the axis-both reference")
+    ap.add_argument(
+        "--variants",
+        nargs="+",
+        default=["default={}"],
+        help="NAME=JSON: RestoreConfig settings over the axis-both reference",
+    )
     ap.add_argument("--no-sequential", action="store_true", help="leave the baseline out")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--out", default="benchmarks/results/combined_tradeoff.json")
@@ -72,8 +77,8 @@ def main() -> None:
                    and (r["overrides"]["insertion_angle_deg"] >= 55) == keep]  # fmt: skip
             if sel:
                 summary[lab][name] = _combined_stats(sel)
-    result = {"summary": summary, "variants": variants, "seed": a.seed, "preset": a.preset, "simulated": True,
-              "rows": rows, "wall_s": time.perf_counter() - t0}  # fmt: skip
+    result = {"summary": summary, "variants": variants, "seed": a.seed, "preset": a.preset,
+              "simulated": True, "rows": rows, "wall_s": time.perf_counter() - t0}  # fmt: skip
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(json_safe(result), indent=1), encoding="utf-8")

@@ -40,9 +40,16 @@ The decision
    the limits, each one a window); near it, the next window is the candidate around the
    estimate (``+-flank``, ``+-rotation_flank`` and the diagonals) that narrows the two
    intervals most per window it costs;
+   while too few windows located the shaft for the profile model but one did, the next
+   window is around that one instead (:func:`_shaft_anchor`);
 3. it stops when the intervals' half-widths are within ``peak_tolerance`` (mm) and
-   ``rotation_tolerance`` (deg) ("converged") or when the next window would overrun
-   ``combined_positions`` ("budget"), and goes to the estimate.
+   ``rotation_tolerance`` (deg) ("converged"; with ``shaft_tolerance``, also when the
+   imaged shaft's two ends are that close to the plane, :func:`shaft_sd`) or when the
+   next window would overrun ``combined_positions`` ("budget"), and goes to the
+   estimate.
+
+Both fits take a Gaussian prior on the rotation about the start
+(``rotation_prior_sd``), which matters only along a flat ridge.
 
 ``no_signal``, ``max_wall_time`` and ``max_iterations`` are decided here too, so
 :func:`vibalign.control.replay_session` reproduces every decision and stop from the
@@ -76,6 +83,7 @@ __all__ = [
     "ridge_energy",
     "shaft_extent",
     "shaft_profile",
+    "shaft_sd",
     "shaft_view",
 ]
 
