@@ -82,7 +82,7 @@ def main() -> None:
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(json_safe(result), indent=1), encoding="utf-8")
-    print(f"axis both at several budgets (SIMULATION, preset {a.preset}, seed {a.seed})")
+    print(f"axis both at several operating points (SIMULATION, preset {a.preset}, seed {a.seed})")
     print(f"{'method':<12} {'mm mean/worst':>14} {'deg mean/worst':>15} positions  ratio")
     seq = summary.get("sequential")
     for lab in labels:
