@@ -2,10 +2,10 @@
 
 For each world (``small`` preset, seeds given), the mean lock-in E of a few 60-frame
 windows with a 0.2 mm, 1.2 Hz heartbeat against the same world without it, plain and with
-``motion="displacement"``.  The heartbeat's phase is drawn from each world's seed.
+``motion="displacement"``, at the aligned pose or ``--offset-mm`` from the needle plane.  The heartbeat's phase is drawn from each world's seed.
 Writes ``benchmarks/results/heartbeat_lockin.json`` and prints a table.
 
-    python benchmarks/heartbeat_lockin.py [--seeds 3 4 5 6 7 8] [--windows 4]
+    python benchmarks/heartbeat_lockin.py [--seeds 3 4 5 6 7 8] [--windows 4] [--offset-mm 0]
 """
 
 from __future__ import annotations
@@ -41,22 +41,30 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[3, 4, 5, 6, 7, 8])
     ap.add_argument("--windows", type=int, default=4)
+    ap.add_argument("--offset-mm", type=float, default=0.0)
     ap.add_argument("--out", default="benchmarks/results/heartbeat_lockin.json")
     args = ap.parse_args()
     rows = []
     print(f"{'seed':>5} {'plain':>8} {'displacement':>13}   (change of lock-in E)")
     for seed in args.seeds:
-        still = mean_energies(seed, args.windows)
-        beat = mean_energies(seed, args.windows, heartbeat_amplitude_mm=0.2, heartbeat_hz=1.2)
+        pose = {"offset_mm": args.offset_mm}
+        still = mean_energies(seed, args.windows, **pose)
+        beat = mean_energies(
+            seed, args.windows, heartbeat_amplitude_mm=0.2, heartbeat_hz=1.2, **pose
+        )
         row = {"seed": seed, **{f"change_{k}": beat[k] / still["None"] - 1 for k in beat}}
         rows.append(row)
         print(f"{seed:>5} {row['change_None']:>+8.3f} {row['change_displacement']:>+13.3f}")
     disp = [r["change_displacement"] for r in rows]
     plain = [r["change_None"] for r in rows]
     print(f"mean  {np.mean(plain):>+8.3f} {np.mean(disp):>+13.3f}   target |change| <= 0.05")
+    inside = sum(abs(d) <= 0.05 for d in disp)
+    print(f"displacement within 5 %: {inside} of {len(disp)} worlds")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"windows": args.windows, "rows": rows}, indent=1))
+    out.write_text(json.dumps(
+            {"windows": args.windows, "offset_mm": args.offset_mm, "rows": rows}, indent=1
+        ))
     print(f"results: {out}")
 
 

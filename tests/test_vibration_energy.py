@@ -296,7 +296,7 @@ def test_displacement_basis_hats_follow_the_measured_motion():
     from scipy.ndimage import gaussian_filter
 
     from vibalign.energy import correlation_length, displacement_basis
-    from vibalign.energy._motion import _fourier_shift
+    from vibalign.energy._motion import FRAMES_PER_KNOT, KNOT_FRACTION, _fourier_shift
 
     texture = gaussian_filter(np.random.default_rng(4).normal(size=(40, 48)), 1.5)
     x = 100.0 + 40.0 * np.repeat(texture[None], T, axis=0)
@@ -306,7 +306,8 @@ def test_displacement_basis_hats_follow_the_measured_motion():
     corr = correlation_length(x, (1.0, 0.0))
     assert 1.0 < corr < 4.0
     assert info["range_px"] == pytest.approx(3.0, rel=0.05)
-    assert basis.shape[0] == min(int(np.ceil(info["range_px"] / (0.4 * corr))) + 1, T // 8)
+    spacing = KNOT_FRACTION * corr
+    assert basis.shape[0] == min(int(np.ceil(info["range_px"] / spacing)) + 1, T // FRAMES_PER_KNOT)
     np.testing.assert_allclose(basis.sum(axis=0), 1.0)
     assert basis.min() >= 0.0
     assert abs(info["axis"][0]) > 0.99  # the motion is along the rows

@@ -37,10 +37,10 @@ __all__ = [
 #: Measured in the simulator (heartbeat 0.2 mm, 1.2 Hz, 60-frame windows): 0.4 keeps the
 #: lock-in energy within 3-4 % of the motionless scene at 0 and 1 mm; 0.6 loses 6 %, 0.3
 #: gains 6-9 % (more regressors fit more of the motion's own intensity change).
-KNOT_FRACTION = 0.4
+KNOT_FRACTION = 0.3
 #: At least this many frames per knot: the number of knots is capped at ``T // 8``
 #: (each knot carries a mean, an in-phase and a quadrature coefficient).
-FRAMES_PER_KNOT = 8
+FRAMES_PER_KNOT = 6
 #: A knot whose hat sums to fewer frames than this over the window is dropped (the
 #: lightest first; its neighbours' hats then reach over it): with too few frames its
 #: in-phase and quadrature coefficients are fitted on a fraction of a motor cycle and the

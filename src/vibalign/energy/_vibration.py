@@ -777,47 +777,56 @@ def _one_frequency_fit(x, x2d, xv, r, method, debias, fs, band, inclusive):
 def _displacement_lockin(x2d, xv, t_rel, omega, phase, basis, extra_rows, debias):
     """Lock-in with the response resolved by tissue displacement (``motion="displacement"``).
 
-    Each pixel is modelled as ``x_t = sum_k h_k(p_t) (c_k + I_k sin(w t + phase) +
-    Q_k cos(w t + phase)) + extra rows``, with ``h_k`` the hat functions of the measured
+    Each pixel is modelled as ``x_t = sum_k h_k(p_t) (c_k + I_k sin(w t + phase)) +
+    Q cos(w t + phase) + extra rows``, with ``h_k`` the hat functions of the measured
     displacement ``p_t`` (``basis``, rows summing to 1): the mean intensity and the response
     to the motor may change with where the tissue under the pixel is.  The energy is that of
     the fitted in-phase part over the window, ``sum_t (sum_k I_k h_k sn_t)^2``, minus the
-    same for the quadrature part (``debias``): a shifted speckle pattern keeps its response
-    energy, so this stays what the motionless scene gives, whereas one coherent ``I`` over
-    the window averages responses of different tissue and cancels.
+    quadrature energy scaled to the in-phase part's white-noise share (``debias``): a
+    shifted speckle pattern keeps its response energy, so this stays what the motionless
+    scene gives, whereas one coherent ``I`` over the window averages responses of different
+    tissue and cancels.
+
+    The quadrature part is one coefficient over the window, not one per knot: a pixel's
+    response is a memoryless function of the motor angle, so it has no quadrature part at
+    any displacement, and the quadrature term only measures noise for the debiasing.
+    Resolved by knot, it also absorbs the part of the in-phase response (and of the motor
+    harmonics) that the hats cannot represent (``h_k sin`` and ``h_k cos`` overlap where a
+    hat localises in time), which the debiasing then removes as if it were noise: measured
+    in the simulator (heartbeat 0.2 mm, seeds 3-8), one coefficient per knot left E 10 %
+    low on average, one over the window 2-6 % (docs/energy.md).
 
     Returns ``(design (n, T), energy (P,), var (Pv,))``.
     """
     arg = omega * t_rel + phase
     hs = basis * np.sin(arg)
-    hc = basis * np.cos(arg)
+    hc = np.cos(arg)[None]
     k = basis.shape[0]
     r = np.vstack([basis, hs, hc, extra_rows])
     pinv = np.linalg.pinv(r.T)  # (n, T): the LS coefficients are pinv @ x
     a_i, a_q = hs @ hs.T, hc @ hc.T
-    # white noise puts s2 * tr(A cov) into each part's fitted energy; the two blocks are
-    # not exactly symmetric (the hats localise in time), so the quadrature energy is
-    # scaled to the in-phase part's noise share before it is subtracted
+    # white noise puts s2 * tr(A cov) into each part's fitted energy: the quadrature
+    # energy is scaled to the in-phase part's noise share before it is subtracted
     cov = pinv @ pinv.T
     tr_i = float(np.trace(a_i @ cov[k : 2 * k, k : 2 * k]))
-    tr_q = float(np.trace(a_q @ cov[2 * k : 3 * k, 2 * k : 3 * k]))
+    tr_q = float(a_q[0, 0] * cov[2 * k, 2 * k])
     q_scale = tr_i / tr_q if tr_q > 0 else 1.0
 
     def energy(ci, cq):
         e = np.einsum("kp,kp->p", a_i @ ci, ci)
         if debias:
-            e -= q_scale * np.einsum("kp,kp->p", a_q @ cq, cq)
+            e -= q_scale * a_q[0, 0] * cq[0] ** 2
         return e
 
-    rows = np.ascontiguousarray(pinv[k : 3 * k])
+    rows = np.ascontiguousarray(pinv[k : 2 * k + 1])
     with np.errstate(invalid="ignore", over="ignore"):
         c = _project(x2d, rows)
     e = energy(c[:k], c[k:])
     coef_v = pinv @ xv
     rss = np.maximum(np.einsum("tp,tp->p", xv, xv) - np.einsum("tp,tp->p", r.T @ coef_v, xv), 0.0)
     s2 = rss / max(xv.shape[0] - np.linalg.matrix_rank(r), 1)
-    e_v = energy(coef_v[k : 2 * k], coef_v[2 * k : 3 * k])
-    var = 4.0 * s2 * (np.maximum(e_v, 0.0) + (1.0 if debias else 0.5) * k * s2)
+    e_v = energy(coef_v[k : 2 * k], coef_v[2 * k : 2 * k + 1])
+    var = 4.0 * s2 * (np.maximum(e_v, 0.0) + (1.0 if debias else 0.5) * tr_i * s2)
     return r, e, var
 
 
