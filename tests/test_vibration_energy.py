@@ -347,10 +347,11 @@ def test_displacement_lockin_keeps_the_energy_under_a_heartbeat():
     plain = np.mean([e.energy for e in moving[None]])
     resolved = np.mean([e.energy for e in moving["displacement"]])
     assert plain < 0.8 * e0
-    # most of the loss comes back (measured over seeds 3-8: -1 % to -17 %, plain -52 % to
-    # -81 %; docs/energy.md)
-    assert resolved == pytest.approx(e0, rel=0.25)
-    assert e0 - resolved < 0.4 * (e0 - plain)
+    # most of the loss comes back (measured over seeds 3-8: -10 % to +7 %, on fresh seeds
+    # 11-16 -10 % to +6 %, plain -50 % to -87 %; docs/energy.md); seed 3 is one of the
+    # worst worlds (-7 %)
+    assert resolved == pytest.approx(e0, rel=0.12)
+    assert e0 - resolved < 0.2 * (e0 - plain)
     assert all(e.extra["motion_knots"] > 2 for e in moving["displacement"])
     with pytest.raises(InputError, match="motion='displacement'"):
         vibration_energy(moving[None][0].heatmap[None].repeat(60, 0), fs=FS, motion="displacement")
