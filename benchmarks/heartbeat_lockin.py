@@ -2,8 +2,10 @@
 
 For each world (``small`` preset, seeds given), the mean lock-in E of a few 60-frame
 windows with a 0.2 mm, 1.2 Hz heartbeat against the same world without it, plain and with
-``motion="displacement"``, at the aligned pose or ``--offset-mm`` from the needle plane.  The heartbeat's phase is drawn from each world's seed.
-Writes ``benchmarks/results/heartbeat_lockin.json`` and prints a table.
+``motion="displacement"``, at the aligned pose or ``--offset-mm`` from the needle plane.
+The heartbeat's phase is drawn from each world's seed.  Choose the method on some seeds
+and report it on others.  Writes ``benchmarks/results/heartbeat_lockin.json`` and prints
+a table.
 
     python benchmarks/heartbeat_lockin.py [--seeds 3 4 5 6 7 8] [--windows 4] [--offset-mm 0]
 """

@@ -34,12 +34,14 @@ __all__ = [
 
 #: Knot spacing of :func:`displacement_basis` as a fraction of the speckle correlation
 #: length (half width at half maximum of the image autocorrelation along the motion).
-#: Measured in the simulator (heartbeat 0.2 mm, 1.2 Hz, 60-frame windows): 0.4 keeps the
-#: lock-in energy within 3-4 % of the motionless scene at 0 and 1 mm; 0.6 loses 6 %, 0.3
-#: gains 6-9 % (more regressors fit more of the motion's own intensity change).
+#: Measured in the simulator (heartbeat 0.2 mm, 1.2 Hz, 60-frame windows, worlds 3-8, the
+#: lock-in with one quadrature coefficient): mean change of E against the motionless
+#: scene -5.9 / -3.6 / -3.0 % at 0 mm and +1.0 / +1.3 / +1.8 % at 1 mm for 0.4 / 0.35 /
+#: 0.3; the spread between worlds (about 5 %) hardly depends on it (docs/energy.md).
 KNOT_FRACTION = 0.3
-#: At least this many frames per knot: the number of knots is capped at ``T // 8``
-#: (each knot carries a mean, an in-phase and a quadrature coefficient).
+#: At least this many frames per knot: the number of knots is capped at
+#: ``T // FRAMES_PER_KNOT`` (each knot carries a mean and an in-phase coefficient; the
+#: quadrature coefficient is one for the window).
 FRAMES_PER_KNOT = 6
 #: A knot whose hat sums to fewer frames than this over the window is dropped (the
 #: lightest first; its neighbours' hats then reach over it): with too few frames its
@@ -143,8 +145,8 @@ def displacement_basis(frames, *, knot_fraction: float | None = None):
     principal direction of the mean-removed shift track) to one displacement ``p_t`` per
     frame.  Knots are spread evenly over ``[min p, max p]``, about ``knot_fraction``
     speckle correlation lengths apart (:func:`correlation_length` along that axis), at
-    most ``T // 8`` of them; a knot carrying fewer than ``MIN_KNOT_FRAMES`` frames is
-    dropped.  Row ``k`` is the piecewise-linear function that is 1 at knot ``k`` and 0 at
+    most ``T // FRAMES_PER_KNOT`` of them; a knot carrying fewer than ``MIN_KNOT_FRAMES``
+    frames is dropped.  Row ``k`` is the piecewise-linear function that is 1 at knot ``k`` and 0 at
     its neighbours (constant beyond the end knots); the rows sum to 1.  When the
     displacement spans less than one spacing, ``basis`` is a single row of ones (nothing
     to resolve).  Knot spacing ``knot_fraction`` defaults to :data:`KNOT_FRACTION`.
