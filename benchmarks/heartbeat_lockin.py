@@ -64,9 +64,9 @@ def main() -> None:
     print(f"displacement within 5 %: {inside} of {len(disp)} worlds")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(
-            {"windows": args.windows, "offset_mm": args.offset_mm, "rows": rows}, indent=1
-        ))
+    out.write_text(
+        json.dumps({"windows": args.windows, "offset_mm": args.offset_mm, "rows": rows}, indent=1)
+    )
     print(f"results: {out}")
 
 
