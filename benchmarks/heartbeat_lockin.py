@@ -1,13 +1,15 @@
 """Lock-in energy under a heartbeat-like motion, over several worlds (issue 14).
 
 For each world (``small`` preset, seeds given), the mean lock-in E of a few 60-frame
-windows with a 0.2 mm, 1.2 Hz heartbeat against the same world without it, plain and with
-``motion="displacement"``, at the aligned pose or ``--offset-mm`` from the needle plane.
+windows with a heartbeat (default 0.2 mm, 1.2 Hz, axial) against the same world without
+it, plain and with ``motion="displacement"``, at the aligned pose or ``--offset-mm`` from
+the needle plane.
 The heartbeat's phase is drawn from each world's seed.  Choose the method on some seeds
 and report it on others.  Writes ``benchmarks/results/heartbeat_lockin.json`` and prints
 a table.
 
     python benchmarks/heartbeat_lockin.py [--seeds 3 4 5 6 7 8] [--windows 4] [--offset-mm 0]
+        [--amplitude-mm 0.2] [--hz 1.2] [--direction-deg 90]
 """
 
 from __future__ import annotations
@@ -44,6 +46,9 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[3, 4, 5, 6, 7, 8])
     ap.add_argument("--windows", type=int, default=4)
     ap.add_argument("--offset-mm", type=float, default=0.0)
+    ap.add_argument("--amplitude-mm", type=float, default=0.2, help="heartbeat amplitude")
+    ap.add_argument("--hz", type=float, default=1.2, help="heartbeat frequency")
+    ap.add_argument("--direction-deg", type=float, default=90.0, help="90 = axial, 0 = lateral")
     ap.add_argument("--out", default="benchmarks/results/heartbeat_lockin.json")
     args = ap.parse_args()
     rows = []
@@ -52,7 +57,12 @@ def main() -> None:
         pose = {"offset_mm": args.offset_mm}
         still = mean_energies(seed, args.windows, **pose)
         beat = mean_energies(
-            seed, args.windows, heartbeat_amplitude_mm=0.2, heartbeat_hz=1.2, **pose
+            seed,
+            args.windows,
+            heartbeat_amplitude_mm=args.amplitude_mm,
+            heartbeat_hz=args.hz,
+            heartbeat_direction_deg=args.direction_deg,
+            **pose,
         )
         row = {"seed": seed, **{f"change_{k}": beat[k] / still["None"] - 1 for k in beat}}
         rows.append(row)
@@ -64,9 +74,7 @@ def main() -> None:
     print(f"displacement within 5 %: {inside} of {len(disp)} worlds")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(
-        json.dumps({"windows": args.windows, "offset_mm": args.offset_mm, "rows": rows}, indent=1)
-    )
+    out.write_text(json.dumps({**vars(args), "out": str(args.out), "rows": rows}, indent=1))
     print(f"results: {out}")
 
 
