@@ -146,8 +146,8 @@ def displacement_basis(frames, *, knot_fraction: float | None = None):
     frame.  Knots are spread evenly over ``[min p, max p]``, about ``knot_fraction``
     speckle correlation lengths apart (:func:`correlation_length` along that axis), at
     most ``T // FRAMES_PER_KNOT`` of them; a knot carrying fewer than ``MIN_KNOT_FRAMES``
-    frames is dropped.  Row ``k`` is the piecewise-linear function that is 1 at knot ``k`` and 0 at
-    its neighbours (constant beyond the end knots); the rows sum to 1.  When the
+    frames is dropped.  Row ``k`` is the piecewise-linear function that is 1 at knot ``k``
+    and 0 at its neighbours (constant beyond the end knots); the rows sum to 1.  When the
     displacement spans less than one spacing, ``basis`` is a single row of ones (nothing
     to resolve).  Knot spacing ``knot_fraction`` defaults to :data:`KNOT_FRACTION`.
 

@@ -793,8 +793,9 @@ def _displacement_lockin(x2d, xv, t_rel, omega, phase, basis, extra_rows, debias
     Resolved by knot, it also absorbs the part of the in-phase response (and of the motor
     harmonics) that the hats cannot represent (``h_k sin`` and ``h_k cos`` overlap where a
     hat localises in time), which the debiasing then removes as if it were noise: measured
-    in the simulator (heartbeat 0.2 mm, seeds 3-8), one coefficient per knot left E 10 %
-    low on average, one over the window 2-6 % (docs/energy.md).
+    in the simulator (heartbeat 0.2 mm, worlds 3-8), one coefficient per knot left E
+    10.5 % low on average, one for the window 5.9 % (same knots) and 3.0 % with the finer
+    knots it allows (docs/energy.md).
 
     Returns ``(design (n, T), energy (P,), var (Pv,))``.
     """
