@@ -34,8 +34,9 @@ BOUND_WINDOWS = 6
 
 
 def row(result: dict) -> str:
+    tag = f" {result['tag']}" if result.get("tag") else ""
     cells = [
-        f"`{result['strategy']}`",
+        f"`{result['strategy']}`{tag}",
         result.get("preset", "default"),
         result.get("metric", "paper"),
     ]
@@ -80,6 +81,26 @@ def bound_rows(results: list[dict]) -> list[str]:
     return out
 
 
+def overrides(pairs: list[str] | None, axis: str) -> dict:
+    """``--set name=value`` (every axis) or ``--set axis.name=value`` as config fields.
+
+    Values are JSON (``0.8``, ``[0.5, 1]``, ``null``); a bare word is a string.
+    """
+    out = {}
+    for pair in pairs or []:
+        name, sep, value = pair.partition("=")
+        if not sep:
+            raise SystemExit(f"--set: use name=value, got {pair!r}")
+        target, dot, field = name.rpartition(".")
+        if dot and target != axis:
+            continue
+        try:
+            out[field] = json.loads(value)
+        except json.JSONDecodeError:
+            out[field] = value
+    return out
+
+
 def run(a) -> list[str]:
     """Run the benchmark for each strategy on the same trials; returns the JSON paths."""
     import os
@@ -106,7 +127,8 @@ def run(a) -> list[str]:
     for strategy in a.strategies.split(","):
         t1 = time.perf_counter()
         cfgs = {
-            k: {**v, "config": {**v["config"], "strategy": strategy}} for k, v in configs.items()
+            k: {**v, "config": {**v["config"], **overrides(a.set, k), "strategy": strategy}}
+            for k, v in configs.items()
         }
         rows = list(
             map_tasks(
@@ -116,6 +138,8 @@ def run(a) -> list[str]:
         result = {
             **summarize(rows, a.trials),
             "strategy": strategy,
+            "tag": a.tag,
+            "overrides": list(a.set or []),
             "metric": a.metric,
             "preset": a.preset,
             "geometry": "inplane",
@@ -128,7 +152,8 @@ def run(a) -> list[str]:
             "seed": a.seed,
             "wall_s": cal_s + time.perf_counter() - t1,
         }
-        out = Path(a.out_dir) / f"paper_{strategy}_{a.preset}_{a.metric}_seed{a.seed}.json"
+        tag = f"_{a.tag}" if a.tag else ""
+        out = Path(a.out_dir) / f"paper_{strategy}{tag}_{a.preset}_{a.metric}_seed{a.seed}.json"
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(json_safe(result), indent=1), encoding="utf-8")
         box_plot(rows, out.with_suffix(".png"))
@@ -149,6 +174,14 @@ def main() -> None:
     ap.add_argument("--strategies", default="model,flank,paper")
     ap.add_argument("--axis", action="append", default=None)
     ap.add_argument("--out-dir", default="benchmarks/results")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=None,
+        metavar="[AXIS.]NAME=VALUE",
+        help="override a RestoreConfig field after the calibration (experiments)",
+    )
+    ap.add_argument("--tag", default="", help="added to the JSON file names")
     a = ap.parse_args()
     paths = list(a.results) + (run(a) if a.run else [])
     results = []

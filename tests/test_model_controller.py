@@ -8,6 +8,7 @@ are the calibration's attenuation model (floor + Gaussian) with speckle-scale bu
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -24,6 +25,7 @@ from vibalign.control import (
     initial_state,
     step,
 )
+from vibalign.control._policy import model_fit, next_position, pose_variance
 
 # the shapes calibrate() measures on the simulator's reference world (order of magnitude)
 SHAPES = {
@@ -179,6 +181,36 @@ def test_a_window_on_the_flank_informs_the_centre_more_than_one_on_top():
     top = center_variance_after(fit, 0.0, 0.05)
     flank = center_variance_after(fit, 1.3, 0.05)
     assert flank < top < fit.center_sd**2 * (1 + 1e-9)
+
+
+def test_repeated_windows_share_their_pose_bump():
+    """Repeating a window averages its noise, never the landscape's bump at that pose."""
+    bump, noise = 0.02, 0.003
+    variances = [pose_variance(1.0, [noise**2] * n, bump) for n in (1, 2, 4, 16)]
+    assert all(a > b for a, b in itertools.pairwise(variances))
+    assert variances[-1] >= bump**2
+    assert variances[0] == pytest.approx(bump**2 + noise**2)
+
+
+def test_a_repeat_is_not_chosen_where_the_pose_bump_dominates():
+    """Window noise (0.3 %) far below the landscape's bumps (2 %): re-measuring a visited
+    flank cannot average its bump, so the design puts the next window at a new pose
+    (fitting repeats as independent windows chose the repeat in 4 of these 20 draws)."""
+    rng = np.random.default_rng(5)
+    cfg = calibrated(Axis.TRANSLATION, 0.003)
+    repeats = 0
+    for _ in range(20):
+        c = float(rng.uniform(-0.05, 0.05))
+        xs = [-2.6, -1.3, 0.0, 1.3, 1.3 + float(rng.uniform(0.5, 1.5))]
+        bumps = 1 + 0.02 * rng.standard_normal(len(xs))
+        hist = [
+            (x, (0.15 + 0.85 * math.exp(-0.5 * ((x - c) / 1.3) ** 2)) * b)
+            for x, b in zip(xs, bumps, strict=True)
+        ]
+        sig = [math.hypot(cfg.repeat_cv, cfg.landscape_cv) * e for _, e in hist]
+        x = next_position(cfg, model_fit(cfg, hist, sig), hist, sig, floor=None)
+        repeats += any(abs(x - h[0]) < 1e-6 for h in hist)
+    assert repeats == 0, f"{repeats}/20 designs repeated a pose"
 
 
 # -- stops decided in the pure step ------------------------------------------------------

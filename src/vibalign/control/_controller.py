@@ -737,7 +737,11 @@ def _model_step(base, state, obs, history, e_low: float):
         return 0 if d < 0.5 * cfg.min_step else math.ceil(d / cfg.max_step - 1e-9)
 
     fit = model_fit(cfg, history, sigmas)
-    if fit is not None and fit.inside and bracketed(history, sigmas, z=cfg.bracket_z, e_low=e_low):
+    if (
+        fit is not None
+        and fit.inside
+        and bracketed(history, sigmas, z=cfg.bracket_z, e_low=e_low, landscape_cv=cfg.landscape_cv)
+    ):
         half = fit.half_width(cfg.confidence_z)
         if half <= cfg.peak_tolerance:
             return _done(state, obs, history, "converged", fit.center - p, "to peak")

@@ -22,15 +22,20 @@ import math
 
 from ._estimator import PeakFit, center_variance_after, energy_sigma, fit_peak
 
-__all__ = ["bracketed", "model_fit", "next_position", "seek_target"]
+__all__ = ["bracketed", "model_fit", "next_position", "pose_variance", "seek_target"]
 
 #: Candidates whose predicted variance is within this fraction of the best one's are
 #: equally good; the one nearest the probe wins (a shorter move, less time).
 DESIGN_TIE = 0.01
 
 
-def _merged(history, sigmas):
-    """Per distinct position: mean energy and the standard deviation of that mean."""
+def _merged(history, sigmas, landscape_cv: float = 0.0):
+    """Per distinct position: mean energy and the standard deviation of that mean.
+
+    The landscape's bumps (``landscape_cv`` times the energy) belong to the pose, so the
+    windows at one pose share them: only the rest of each window's variance averages
+    down with repeats (:func:`pose_variance`).
+    """
     pts: dict[float, list[tuple[float, float]]] = {}
     for (x, e), s in zip(history, sigmas, strict=True):
         pts.setdefault(round(x, 6), []).append((e, s))
@@ -38,14 +43,27 @@ def _merged(history, sigmas):
     es, ss = [], []
     for x in xs:
         vals = pts[x]
-        es.append(sum(v[0] for v in vals) / len(vals))
-        ss.append(math.sqrt(sum(v[1] ** 2 for v in vals)) / len(vals))
+        mean = sum(v[0] for v in vals) / len(vals)
+        es.append(mean)
+        own = [max(v[1] ** 2 - (landscape_cv * v[0]) ** 2, 0.0) for v in vals]
+        ss.append(math.sqrt(pose_variance(mean, own, landscape_cv)))
     return xs, es, ss
 
 
-def bracketed(history, sigmas, *, z: float, e_low: float = 0.0) -> bool:
+def pose_variance(energy: float, own_variances, landscape_cv: float) -> float:
+    """Variance of the mean energy of the windows at one pose.
+
+    ``(landscape_cv * energy)^2`` (the pose's own bump, shared by its windows) plus the
+    mean of the windows' other variances (repeatability, spread, noise floor) over their
+    number: repeating a window averages its noise, never the landscape's bump.
+    """
+    n = len(own_variances)
+    return (landscape_cv * energy) ** 2 + sum(own_variances) / (n * n)
+
+
+def bracketed(history, sigmas, *, z: float, e_low: float = 0.0, landscape_cv: float = 0.0) -> bool:
     """The best position has, on each side, a window lower by more than ``z`` sd."""
-    xs, es, ss = _merged(history, sigmas)
+    xs, es, ss = _merged(history, sigmas, landscape_cv)
     if len(xs) < 3:
         return False
     i = max(range(len(xs)), key=es.__getitem__)
@@ -59,11 +77,17 @@ def bracketed(history, sigmas, *, z: float, e_low: float = 0.0) -> bool:
 
 
 def model_fit(cfg, history, sigmas) -> PeakFit | None:
-    """The estimator over every window so far, with the configuration's priors."""
+    """The estimator over every pose so far, with the configuration's priors.
+
+    Windows repeated at one pose enter as their mean, with the variance of that mean
+    (:func:`pose_variance`): they share the pose's landscape bump, so fitting them as
+    independent entries would count that bump once per repeat.
+    """
+    xs, es, ss = _merged(history, sigmas, cfg.landscape_cv)
     return fit_peak(
-        [h[0] for h in history],
-        [h[1] for h in history],
-        list(sigmas),
+        xs,
+        es,
+        ss,
         width=float(cfg.width if cfg.width is not None else cfg.flank_distance),
         width_prior_cv=cfg.width_prior_cv,
         floor_fraction=cfg.floor_fraction,
@@ -81,7 +105,7 @@ def seek_target(cfg, history, sigmas, last_move: float, origin: float = 0.0) -> 
     ``grow`` while the energy keeps rising that way; a side explored to the travel
     limit is not extended ("travel limit" when the best window lies at that edge).
     """
-    xs, es, ss = _merged(history, sigmas)
+    xs, es, ss = _merged(history, sigmas, cfg.landscape_cv)
     travel = cfg.limits.max_travel(cfg.axis)
     diff = es[-1] - es[0]
     if abs(diff) > cfg.bracket_z * math.hypot(ss[-1], ss[0]):
@@ -106,8 +130,10 @@ def next_position(cfg, fit: PeakFit, history, sigmas, *, floor: float | None) ->
 
     Candidates: ``centre +- k * width`` for ``k`` in ``design_widths`` (within the
     travel limits) and every position already visited.  A candidate within half a
-    ``min_step`` of a visited position is that position (a repeat).  Ties (within 1 %)
-    go to the candidate nearest the probe.
+    ``min_step`` of a visited position is that position (a repeat); a repeat adds only
+    what it takes off that pose's variance (:func:`pose_variance`: the noise averages,
+    the landscape's bump does not).  Ties (within 1 %) go to the candidate nearest the
+    probe.
     """
     travel = cfg.limits.max_travel(cfg.axis)
     visited = sorted({round(h[0], 6) for h in history})
@@ -118,11 +144,26 @@ def next_position(cfg, fit: PeakFit, history, sigmas, *, floor: float | None) ->
             near = [v for v in visited if abs(v - x) < 0.5 * cfg.min_step]
             cands.add(near[0] if near else round(x, 6))
     rel = math.hypot(cfg.repeat_cv, cfg.landscape_cv)
+    lcv = cfg.landscape_cv
+    at_pose: dict[float, list[tuple[float, float]]] = {}
+    for (hx, he), hs in zip(history, sigmas, strict=True):
+        at_pose.setdefault(round(hx, 6), []).append((he, hs))
     p = history[-1][0]
     scored = []
     for x in sorted(cands):
         e = float(fit.predict(x))
         s = energy_sigma(e, relative=rel, noise_floor=floor, floor_relative=cfg.floor_uncertainty)
+        seen = at_pose.get(round(x, 6))
+        if seen:  # a repeat: the information it adds to that pose's mean
+            mean = sum(v[0] for v in seen) / len(seen)
+            own = [max(v[1] ** 2 - (lcv * v[0]) ** 2, 0.0) for v in seen]
+            before = pose_variance(mean, own, lcv)
+            after = pose_variance(mean, [*own, max(s * s - (lcv * e) ** 2, 0.0)], lcv)
+            gain = 1.0 / after - 1.0 / before if after > 0 and before > 0 else 0.0
+            if not gain > 0:
+                scored.append((math.inf, abs(x - p), x))
+                continue
+            s = 1.0 / math.sqrt(gain)
         scored.append((center_variance_after(fit, x, s), abs(x - p), x))
     finite = [t for t in scored if math.isfinite(t[0])]
     if not finite:  # a degenerate fit (e.g. zero energies): no design, stay nearest
