@@ -9,6 +9,10 @@
 trials) but calibrates once, and writes ``paper_<strategy>_<preset>_<metric>_seed<seed>.json``
 in the benchmark's own format into ``--out-dir``.
 
+``--set [AXIS.]NAME=VALUE`` overrides a RestoreConfig field after the calibration (e.g.
+``--set rotation.peak_tolerance=0.8``; an experiment, recorded in the JSON as
+``overrides``) and ``--tag`` names such a run in the file name and the table.
+
 Each JSON comes from ``vibalign benchmark paper`` (same ``--seed`` and ``--trials``, so
 the same tissues, needles and offsets); the table gives, per axis, the mean / worst
 final error, the mean positions (windows, the final check included), how the runs

@@ -153,15 +153,16 @@ def peaks_main(args) -> None:
         for spec in trial_specs(1, seed=seed, axes=("rotation",)):
             jobs.append((f"benchmark seed {seed}", spec["seed"], spec["overrides"], 1))
     needle = {"insertion_angle_deg": 50.0, "tip_depth_mm": 30.0, "entry_lateral_mm": -25.0}
-    for k in range(args.tissues):
+    for k in range(0 if args.benchmark_only else args.tissues):
         jobs.append(("tissue alone", 700 + k, needle, 1))
-    for angle in (35.0, 45.0, 55.0, 65.0):
-        for depth in (27.0, 33.0):
-            geometry = {**needle, "insertion_angle_deg": angle, "tip_depth_mm": depth}
-            jobs.append(("geometry alone", 701, geometry, 1))
-    for k in range(2):
-        jobs.append(("reverse order", 700 + k, needle, -1))
-    jobs.append(("reference (seed 99991)", 99991, needle, 1))
+    if not args.benchmark_only:
+        for angle in (35.0, 45.0, 55.0, 65.0):
+            for depth in (27.0, 33.0):
+                geometry = {**needle, "insertion_angle_deg": angle, "tip_depth_mm": depth}
+                jobs.append(("geometry alone", 701, geometry, 1))
+        for k in range(2):
+            jobs.append(("reverse order", 700 + k, needle, -1))
+        jobs.append(("reference (seed 99991)", 99991, needle, 1))
     t0 = time.perf_counter()
     with ProcessPoolExecutor(args.workers) as pool:
         rows = list(pool.map(peak_sweep, jobs))
@@ -242,7 +243,9 @@ def peaks_main(args) -> None:
         "wall_s": time.perf_counter() - t0,
         "command": "python benchmarks/rotation_landscape.py --peaks "
         f"--seeds {args.seeds} --workers {args.workers} --width {args.width} "
-        f"--fit-range {args.fit_range} --tissues {args.tissues}",
+        f"--fit-range {args.fit_range} --tissues {args.tissues}"
+        + (" --benchmark-only" if args.benchmark_only else "")
+        + "".join(f" --compare {p}" for p in args.compare or []),
     }
     out.write_text(json.dumps(json_safe(result), indent=1, allow_nan=False), encoding="utf-8")
     print(f"results: {out} ({result['wall_s']:.0f} s)")
@@ -264,6 +267,9 @@ def main() -> None:
     ap.add_argument("--width", type=float, default=6.76, help="--peaks: model width (deg)")
     ap.add_argument("--fit-range", type=float, default=7.0, help="--peaks: fit within (deg)")
     ap.add_argument("--compare", action="append", help="--peaks: benchmark JSONs, same seeds")
+    ap.add_argument(
+        "--benchmark-only", action="store_true", help="--peaks: only the benchmark's worlds"
+    )
     args = ap.parse_args()
     if args.peaks:
         peaks_main(args)
