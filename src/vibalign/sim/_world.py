@@ -43,12 +43,25 @@ _WALL_HALF_MM = 0.3  # half width of the needle-wall band used for calibration a
 _BG_BAND_MM = (2.5, 5.0)  # in-plane distance band of the CNR background
 
 
+_TWO_PI = 2.0 * math.pi
+
+
 def _carrier(phase: np.ndarray) -> np.ndarray:
     """``exp(-i phase)`` as complex64 (float64 phase for absolute depths, float32 for
-    displacements)."""
+    displacements).
+
+    A float64 phase (up to ~2000 rad for a depth) is first reduced to [-pi, pi] in
+    float64 and then evaluated in float32: numpy's float32 ``cos``/``sin`` are
+    vectorised, its float64 ones are not (10x slower measured); the result differs from
+    float64 evaluation by about 2e-7 (the float32 rounding of the reduced phase)."""
+    if phase.dtype == np.float64:
+        turns = np.rint(phase * (1.0 / _TWO_PI))
+        turns *= _TWO_PI
+        phase = np.subtract(phase, turns, dtype=np.float64).astype(np.float32)
     out = np.empty(phase.shape, np.complex64)
-    out.real = np.cos(phase)
-    out.imag = -np.sin(phase)
+    np.cos(phase, out=out.real)
+    np.sin(phase, out=out.imag)
+    np.negative(out.imag, out=out.imag)
     return out
 
 
@@ -522,19 +535,19 @@ class SimWorld:
         q = box["xyz"][sel] - position
         if turned:
             q = q @ rotation
-        rows = q[:, 2] * (1.0 / dz) + (-self.imaging.depth_range_mm[0] / dz + self._mz)
+        qy, qz = q[:, 1], q[:, 2]
+        rows = qz * (1.0 / dz) + (-self.imaging.depth_range_mm[0] / dz + self._mz)
         cols = q[:, 0] * (1.0 / dx) + (0.5 * self.imaging.width_mm / dx - 0.5 + self._mx)
         # one pixel of room on every side for a displaced point's cell (all in the margin)
-        ok = (
-            (np.abs(q[:, 1]) <= ext + 0.2)
-            & (rows >= 1)
-            & (rows < hp - 2)
-            & (cols >= 1)
-            & (cols < wp - 2)
-        )
+        ok = np.abs(qy) <= ext + 0.2
+        ok &= rows >= 1
+        ok &= rows < hp - 2
+        ok &= cols >= 1
+        ok &= cols < wp - 2
         order = np.flatnonzero(ok)
         idx = sel[order]
-        q, rows, cols = q[order], rows[order], cols[order]
+        # contiguous columns from here on (the lateral position is in ``cols``)
+        qy, qz, rows, cols = qy[order], qz[order], rows[order], cols[order]
         if grouped:  # the box is sorted by group: each group is a run of idx
             b = np.searchsorted(idx, box["level_starts"]).tolist()
             levels = box["levels"].tolist()
@@ -544,12 +557,12 @@ class SimWorld:
         r0 = np.floor(rows)
         c0 = np.floor(cols)
         rot32 = rotation.astype(np.float32)
-        w0, wy = self._beam.with_slope(q[:, 1], q[:, 2])
-        base = box["amp"][idx] * _carrier(k2 * q[:, 2])
+        w0, wy = self._beam.with_slope(qy, qz)
+        base = box["amp"][idx] * _carrier(k2 * qz)
         return {
             "groups": groups,
-            "qy": q[:, 1].astype(np.float32),
-            "qz": q[:, 2].astype(np.float32),
+            "qy": qy.astype(np.float32),
+            "qz": qz.astype(np.float32),
             "gain": box["gain"][idx],
             # probe frame (a rotation keeps the cross product)
             "rho": np.ascontiguousarray((box["rho"][idx] @ rot32 if turned else box["rho"][idx]).T),
