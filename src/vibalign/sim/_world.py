@@ -33,6 +33,7 @@ from ._imaging import (
     psf_transfer,
     splat_iq,
 )
+from ._kernels import kernels
 from ._scene import Tissue, make_needle, needle_reflectors, reflector_positions, shear_basis
 
 __all__ = ["SimWorld"]
@@ -140,6 +141,7 @@ class SimWorld:
         self._tiled_pools: dict[int, np.ndarray] = {}
         self._speckle_rms = 1.0
         self._needle_gain = 1.0
+        self._kernels = kernels()  # None: the numpy path
         self._calibrate()
         self.robot = SimProbeRobot(self)
         self.source = SimFrameSource(self)
@@ -412,36 +414,52 @@ class SimWorld:
         return levels, parts, sizes
 
     def _add_tile_basis(self, tiles: list[tuple]) -> None:
-        """Compute the shear basis of these tiles' scatterers in one batch."""
+        """Compute the shear basis of these tiles' scatterers in one batch.
+
+        The arithmetic of :func:`shear_basis`, one coordinate column at a time
+        (contiguous arrays: 3-4x fewer memory passes than on ``(N, 3)`` rows)."""
         sc = self.scene
+        ndl = self.needle
         parts = [self.tissue.tile(t) for t in tiles] or [np.zeros((0, 4), np.float32)]
         owner = np.repeat(np.arange(len(parts)), [len(p) for p in parts])
         pts = np.concatenate(parts)
-        live = pts[:, 3] != 0
-        pts, owner = pts[live], owner[live]
-        xyz = pts[:, :3].astype(np.float64)
-        gain, rho, tang = shear_basis(
-            xyz,
-            self.needle,
-            coupling=sc.coupling,
-            decay_power=sc.decay_power,
-            cutoff_mm=sc.cutoff_mm,
-            tip_decay_mm=sc.tip_decay_mm,
-        )
-        # no scatterers inside the steel shaft
-        s_ax = (xyz - self.needle.tip) @ self.needle.direction
-        out = ~((np.sum(rho**2, axis=1) < self.needle.radius**2) & (s_ax <= 0))
+        tip = ndl.tip.tolist()
+        d = ndl.direction.tolist()
+        a = ndl.radius
+        rel = [pts[:, i].astype(np.float64) - tip[i] for i in range(3)]
+        s_ax = rel[0] * d[0] + rel[1] * d[1] + rel[2] * d[2]  # > 0 beyond the tip
+        rho = [rel[i] - s_ax * d[i] for i in range(3)]
+        r2 = rho[0] * rho[0] + rho[1] * rho[1] + rho[2] * rho[2]
+        radial = np.sqrt(r2)
+        r = np.maximum(radial, a)
+        gain = sc.coupling * (a / r) ** (sc.decay_power + 1.0)
+        if sc.cutoff_mm is not None:
+            gain = gain * np.exp(-(r - a) / sc.cutoff_mm)
+        gain = np.where(s_ax > 0, gain * np.exp(-np.maximum(s_ax, 0.0) / sc.tip_decay_mm), gain)
+        # tang = direction x rho, as numpy.cross forms it
+        tang = [
+            d[1] * rho[2] - d[2] * rho[1],
+            d[2] * rho[0] - d[0] * rho[2],
+            d[0] * rho[1] - d[1] * rho[0],
+        ]
+        # tissue only (no amplitude above the skin) and no scatterers inside the steel shaft
+        out = np.flatnonzero((pts[:, 3] != 0) & ~((r2 < a**2) & (s_ax <= 0)))
+        n = out.size
         fields = {
-            "xyz": xyz[out],
+            "xyz": pts[out, :3].astype(np.float64),
             "xyz32": np.ascontiguousarray(pts[out, :3]),
             "amp": pts[out, 3],
             "gain": gain[out].astype(np.float32),
             # the carrier-phase swing per radian of motor angle per unit k2 (|tang| = |rho|)
-            "swing": gain[out] * np.sqrt(np.sum(rho[out] ** 2, axis=1)),
-            "rho": rho[out].astype(np.float32),
-            "tang": tang[out].astype(np.float32),
+            "swing": gain[out] * radial[out],
+            "rho": np.empty((n, 3), np.float32),
+            "tang": np.empty((n, 3), np.float32),
         }
-        ends = np.cumsum(np.bincount(owner[out], minlength=len(parts))).tolist()
+        for i in range(3):
+            fields["rho"][:, i] = rho[i][out]
+            fields["tang"][:, i] = tang[i][out]
+        owner = owner[out]
+        ends = np.cumsum(np.bincount(owner, minlength=len(parts))).tolist()
         starts = [0, *ends[:-1]]
         for i, t in enumerate(tiles):
             a, b = starts[i], ends[i]
@@ -532,6 +550,8 @@ class SimWorld:
         )
         # a pure translation (the translation axis of a closed loop) needs no rotation
         turned = not np.array_equal(rotation, np.eye(3))
+        if self._kernels is not None:
+            return self._tissue_points_compiled(box, sel, rotation, position, turned, k, grouped)
         q = box["xyz"][sel] - position
         if turned:
             q = q @ rotation
@@ -577,6 +597,31 @@ class SimWorld:
             "fc": (cols - c0).astype(np.float32),
         }
 
+    def _tissue_points_compiled(self, box, sel, rotation, position, turned, k, grouped):
+        """:meth:`_tissue_points` by the compiled kernel (see :mod:`._kernels`)."""
+        im = self.imaging
+        dz, dx = self._px
+        hp, wp = self._padded
+        beam = self._beam
+        m, *arrays = self._kernels.slab_setup(
+            box["xyz"], sel, np.asarray(position, np.float64), np.asarray(rotation, np.float64),
+            turned, im.elevation_extent_mm + 0.2, 1.0 / dz, -im.depth_range_mm[0] / dz + self._mz,
+            1.0 / dx, 0.5 * im.width_mm / dx - 0.5 + self._mx, hp, wp, beam.table,
+            float(beam.z[0]), float(beam._dz), float(beam._dy), beam.extent_mm,
+            box["amp"], box["gain"], box["rho"], box["tang"], 2.0 * im.k0_per_mm,
+        )  # fmt: skip
+        names = ("idx", "qy", "qz", "gain", "rho", "tang", "base", "b0", "b1", "cell", "fr", "fc")
+        pts = {name: v[..., :m] for name, v in zip(names, arrays, strict=True)}
+        idx = pts.pop("idx")
+        if grouped:  # the box is sorted by group: each group is a run of idx
+            b = np.searchsorted(idx, box["level_starts"]).tolist()
+            levels = box["levels"].tolist()
+            groups = [(n, b[i], b[i + 1]) for i, n in enumerate(levels) if b[i + 1] > b[i]]
+        else:
+            groups = [(k, 0, idx.size)] if idx.size else []
+        pts["groups"] = groups
+        return pts
+
     def _tissue_grids(self, rotation, position, phis: np.ndarray, *, exact: bool) -> np.ndarray:
         """Splat grids ``(K, Hp, Wp)`` of the tissue at angles ``phis``, each scatterer
         evaluated at the nodes its phase swing needs (see :meth:`_render`)."""
@@ -608,8 +653,17 @@ class SimWorld:
         hp, wp = self._padded
         k = len(phis)
         n_pts = pts["gain"].shape[-1]
-        moments = np.zeros((4, k * hp * wp), np.complex64)
         large = self.scene.coupling * float(np.max(np.abs(phis), initial=0.0)) > 0.3
+        if self._kernels is not None and not exact:
+            dz, dx = self._px
+            grids = np.zeros((k, hp * wp), np.complex64)
+            self._kernels.splat_nodes(
+                grids, pts["cell"], pts["fr"], pts["fc"], pts["b0"], pts["b1"], pts["gain"],
+                pts["rho"], pts["tang"], phis.astype(np.float32), 2.0 * self.imaging.k0_per_mm,
+                np.float32(1.0 / dz), np.float32(1.0 / dx), wp, large,
+            )  # fmt: skip
+            return grids.reshape(k, hp, wp)
+        moments = np.zeros((4, k * hp * wp), np.complex64)
         moving = bool(np.any(phis != 0.0))
         phis32 = phis.astype(np.float32)[:, None]
         step = self._SPLAT_CHUNK

@@ -1,0 +1,218 @@
+"""Optional compiled kernels (numba) for the simulator's per-pose hot loops.
+
+The numpy code in :mod:`._world` is the reference and the default tested path.  With
+numba installed (``pip install "vibalign[fast]"``) and ``VIBALIGN_SIM_KERNELS=numba``
+(or ``auto``, which uses numba when it imports), two loops run compiled instead:
+
+* the slab's scatterer set-up per pose (probe-frame position, cut to the grid, beam
+  weight and slope, depth carrier, splat cell), one pass per scatterer instead of some
+  thirty numpy passes;
+* the tissue splat at the Chebyshev nodes (shear displacement, beam and carrier update,
+  bilinear splat), without the four moment grids of the numpy path.
+
+Both do the numpy path's arithmetic in the same precisions (float64 positions,
+float32 displacements and weights), but not always in the same order (the splat adds
+the four corners directly instead of combining moments; libm's float32 ``sin``/``cos``
+are not numpy's), so the images agree to float32 rounding, not bit for bit
+(``tests/test_sim.py`` checks the agreement when numba is installed).
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+from .._errors import ConfigError
+
+__all__ = ["ENV_VAR", "kernels"]
+
+#: Environment variable choosing the kernels: "numpy" (default), "numba" or "auto".
+ENV_VAR = "VIBALIGN_SIM_KERNELS"
+
+
+def kernels():
+    """The compiled kernels (a namespace) when the environment asks for them, else None.
+
+    Raises
+    ------
+    ConfigError
+        For an unknown ``VIBALIGN_SIM_KERNELS`` value, or ``numba`` without numba.
+    """
+    mode = os.environ.get(ENV_VAR, "numpy").strip().lower() or "numpy"
+    if mode == "numpy":
+        return None
+    if mode not in ("numba", "auto"):
+        raise ConfigError(f"{ENV_VAR}: use numpy, numba or auto, got {mode!r}")
+    try:
+        return _compiled()
+    except ImportError:
+        if mode == "auto":
+            return None
+        raise ConfigError(
+            f"{ENV_VAR}=numba needs numba: pip install 'vibalign[fast]' (or unset {ENV_VAR})"
+        ) from None
+
+
+@functools.lru_cache(maxsize=1)
+def _compiled():
+    import math
+
+    import numba
+    import numpy as np
+
+    f32 = np.float32
+    jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+
+    @jit
+    def slab_setup(
+        xyz, sel, position, rot, turned, ext_cut, row_scale, row_off, col_scale, col_off,
+        hp, wp, table, bz0, bdz, bdy, extent, amp, gain, rho, tang, k2,
+    ):  # fmt: skip
+        """Per candidate scatterer: the probe-frame cut and everything the splat needs.
+
+        Returns the kept count and fills (in candidate order) idx, qy, qz (float32),
+        gain, rho/tang (3, n) in the probe frame, b0/b1 (complex64 as float32 pairs),
+        base, cell, fr, fc."""
+        n = sel.shape[0]
+        nz, ny = table.shape
+        idx = np.empty(n, np.int64)
+        qy32 = np.empty(n, np.float32)
+        qz32 = np.empty(n, np.float32)
+        g_out = np.empty(n, np.float32)
+        rho_out = np.empty((3, n), np.float32)
+        tang_out = np.empty((3, n), np.float32)
+        base = np.empty(n, np.complex64)
+        b0 = np.empty(n, np.complex64)
+        b1 = np.empty(n, np.complex64)
+        cell = np.empty(n, np.int64)
+        fr = np.empty(n, np.float32)
+        fc = np.empty(n, np.float32)
+        two_pi = 2.0 * math.pi
+        inv_two_pi = 1.0 / two_pi
+        z_top = nz - 1.000001
+        inv_dy32 = f32(1.0 / bdy)
+        m = 0
+        for j in range(n):
+            s = sel[j]
+            dx_ = xyz[s, 0] - position[0]
+            dy_ = xyz[s, 1] - position[1]
+            dz_ = xyz[s, 2] - position[2]
+            if turned:
+                qx = dx_ * rot[0, 0] + dy_ * rot[1, 0] + dz_ * rot[2, 0]
+                qy = dx_ * rot[0, 1] + dy_ * rot[1, 1] + dz_ * rot[2, 1]
+                qz = dx_ * rot[0, 2] + dy_ * rot[1, 2] + dz_ * rot[2, 2]
+            else:
+                qx, qy, qz = dx_, dy_, dz_
+            rows = qz * row_scale + row_off
+            cols = qx * col_scale + col_off
+            if not (abs(qy) <= ext_cut and rows >= 1 and rows < hp - 2):
+                continue
+            if not (cols >= 1 and cols < wp - 2):
+                continue
+            idx[m] = s
+            qy32[m] = qy
+            qz32[m] = qz
+            g_out[m] = gain[s]
+            for c in range(3):
+                if turned:
+                    rv = rho[s, 0] * f32(rot[0, c]) + rho[s, 1] * f32(rot[1, c])
+                    rv += rho[s, 2] * f32(rot[2, c])
+                    tv = tang[s, 0] * f32(rot[0, c]) + tang[s, 1] * f32(rot[1, c])
+                    tv += tang[s, 2] * f32(rot[2, c])
+                else:
+                    rv = rho[s, c]
+                    tv = tang[s, c]
+                rho_out[c, m] = rv
+                tang_out[c, m] = tv
+            # elevation beam: bilinear in (|y|, z), slope along |y| with the sign of y
+            ay = abs(qy)
+            fy = ay / bdy
+            fz = (qz - bz0) / bdz
+            fz = min(max(fz, 0.0), z_top)
+            iy = min(int(fy), ny - 2)
+            iz = int(fz)
+            ty = f32(fy - iy)
+            tz = f32(fz - iz)
+            t00 = table[iz, iy]
+            t01 = table[iz, iy + 1]
+            near = t00 + (table[iz + 1, iy] - t00) * tz
+            far = t01 + (table[iz + 1, iy + 1] - t01) * tz
+            step = far - near
+            if ay <= extent:
+                w0 = near + step * ty
+                wy = step * (-inv_dy32 if qy < 0 else inv_dy32)
+            else:
+                w0 = np.complex64(0)
+                wy = np.complex64(0)
+            # depth carrier exp(-i k2 qz): reduced in float64, evaluated in float32
+            ph = k2 * qz
+            ph = f32(ph - math.floor(ph * inv_two_pi + 0.5) * two_pi)
+            a = amp[s]
+            bv = np.complex64(complex(a * math.cos(ph), -(a * math.sin(ph))))
+            base[m] = bv
+            b0[m] = bv * w0
+            b1[m] = bv * wy
+            r0 = np.floor(rows)
+            c0 = np.floor(cols)
+            cell[m] = int(r0) * wp + int(c0)
+            fr[m] = rows - r0
+            fc[m] = cols - c0
+            m += 1
+        return m, idx, qy32, qz32, g_out, rho_out, tang_out, base, b0, b1, cell, fr, fc
+
+    @jit
+    def splat_nodes(
+        grids, cell, fr, fc, b0, b1, gain, rho, tang, phis, k2, inv_dz, inv_dx, wp, large
+    ):  # fmt: skip
+        """Add the scatterers, moved to each angle of ``phis``, to ``grids`` (K, Hp*Wp)
+        by bilinear splatting (in runs of points that keep their data in the cache)."""
+        n = gain.shape[0]
+        k = phis.shape[0]
+        run = 2048
+        k2f = f32(k2)
+        one = f32(1.0)
+        sixth = f32(1.0 / 6.0)
+        c24 = f32(1.0 / 24.0)
+        half = f32(0.5)
+        for a in range(0, n, run):
+            e = min(n, a + run)
+            for kk in range(k):
+                phi = phis[kk]
+                g = grids[kk]
+                for i in range(a, e):
+                    beta = phi * gain[i]
+                    if large:
+                        sb = math.sin(beta)
+                        cb = math.cos(beta) - one
+                    else:
+                        b2 = beta * beta
+                        sb = beta * (one - b2 * sixth)
+                        cb = b2 * (b2 * c24 - half)
+                    d_x = cb * rho[0, i] + sb * tang[0, i]
+                    d_y = cb * rho[1, i] + sb * tang[1, i]
+                    d_z = cb * rho[2, i] + sb * tang[2, i]
+                    v = b0[i] + b1[i] * d_y
+                    if phi != 0:
+                        ph = k2f * d_z
+                        v = v * np.complex64(complex(math.cos(ph), -math.sin(ph)))
+                    r = fr[i] + d_z * inv_dz
+                    c = fc[i] + d_x * inv_dx
+                    sr = np.floor(r)
+                    sc = np.floor(c)
+                    r -= sr
+                    c -= sc
+                    j = cell[i] + int(sr) * wp + int(sc)
+                    vr = v * r
+                    v0 = v - vr
+                    g[j] += v0 - v0 * c
+                    g[j + 1] += v0 * c
+                    g[j + wp] += vr - vr * c
+                    g[j + wp + 1] += vr * c
+
+    class _Kernels:
+        pass
+
+    ns = _Kernels()
+    ns.slab_setup = slab_setup
+    ns.splat_nodes = splat_nodes
+    return ns
