@@ -331,23 +331,16 @@ class SimWorld:
 
     _BASIS_FIELDS = ("xyz", "xyz32", "amp", "gain", "swing", "rho", "tang")
 
-    def _box_basis(self, key: tuple, tiles: list[tuple], groups=None) -> dict[str, np.ndarray]:
+    def _box_basis(self, key: tuple, tiles: list[tuple]) -> dict[str, np.ndarray]:
         """World-frame shear basis of the scatterers of some tiles.
 
         It does not depend on the pose: it is computed once per tile (for the tiles not
         seen before, in one batch) and the box's arrays are the tiles' concatenated in
         the order of :meth:`Tissue.in_box`, so a closed loop whose poses cross tile
         boundaries pays for the new tiles only.  The box of the last pose is kept.
-
-        ``groups=(k, phi_ref)`` orders the box by the nodes each scatterer needs at ``k``
-        angles up to ``phi_ref`` (:func:`node_groups`; it depends on the scatterer, not
-        on the pose), each group in box order, with the group bounds in
-        ``box["levels"]`` and ``box["level_starts"]``: a pose's selection from it comes
-        out in the order a per-pose sort gave, without sorting per pose.
         """
-        bkey = (key, groups)
         got = self._basis
-        if got is not None and got[0] == bkey:
+        if got is not None and got[0] == key:
             return got[1]
         cache = self._tile_basis
         missing = [t for t in tiles if t not in cache]
@@ -355,63 +348,40 @@ class SimWorld:
             self._add_tile_basis(missing)
         for t in tiles:
             cache.move_to_end(t)
-        if groups is None:
-            parts = {name: [cache[t][name] for t in tiles] for name in self._BASIS_FIELDS}
-        else:
-            levels, parts, sizes = self._grouped_parts(tiles, *groups)
         basis = {
-            name: np.concatenate(parts[name] or [self._empty_basis[name]])
+            name: np.concatenate([cache[t][name] for t in tiles] or [self._empty_basis[name]])
             for name in self._BASIS_FIELDS
         }
-        if groups is not None:
-            basis["levels"] = np.asarray(levels, np.int64)
-            basis["level_starts"] = np.cumsum([0, *sizes])
         while len(cache) > max(self.tissue.max_tiles, len(tiles)):
             cache.popitem(last=False)
-        self._basis = (bkey, basis)
+        self._basis = (key, basis)
         self._basis_tiles = set(tiles)
         return basis
 
-    def _grouped_parts(self, tiles: list[tuple], k: int, phi_ref: float):
-        """Each tile's arrays split by node group (computed once per tile and grouping),
-        listed group by group, tile by tile: the levels, the parts and each group's size."""
-        k2 = 2.0 * self.imaging.k0_per_mm
+    def _box_levels(self, box: dict, k: int, phi_ref: float) -> tuple[list[int], np.ndarray]:
+        """The node counts of the groups at ``k`` angles up to ``phi_ref`` and, per box
+        scatterer, the index of its group (int8; :func:`node_groups` of its phase swing,
+        which depends on the scatterer, not on the pose), kept with the box."""
         levels = sorted({n for n in _NODE_LEVELS if n < k} | {k})
-        gkey = (k, phi_ref)
-        cache = self._tile_basis
-        todo = [t for t in tiles if cache[t].get("_groups", (None,))[0] != gkey]
-        if todo:  # in one batch: sort by (tile, group), stably, then slice per tile
-            n_lev = len(levels)
-            sizes_t = [len(cache[t]["amp"]) for t in todo]
-            swing = np.concatenate([cache[t]["swing"] for t in todo])
-            need = node_groups(swing * (k2 * phi_ref), k, levels=_NODE_LEVELS)
-            level_of = np.searchsorted(np.asarray(levels), need)
-            owner = np.repeat(np.arange(len(todo)), sizes_t)
-            key = (owner * n_lev + level_of).astype(np.int32)
-            perm = np.argsort(key, kind="stable")
-            bounds = np.concatenate([[0], np.cumsum(np.bincount(key, minlength=len(todo) * n_lev))])
-            bounds = bounds.tolist()
-            fields = {
-                name: np.concatenate([cache[t][name] for t in todo])[perm]
-                for name in self._BASIS_FIELDS
-            }
-            for i, t in enumerate(todo):
-                cuts = bounds[i * n_lev : (i + 1) * n_lev + 1]
-                cache[t]["_groups"] = (
-                    gkey,
-                    {
-                        name: [v[cuts[j] : cuts[j + 1]] for j in range(n_lev)]
-                        for name, v in fields.items()
-                    },
-                )
-        parts = {
-            name: [cache[t]["_groups"][1][name][j] for j in range(len(levels)) for t in tiles]
-            for name in self._BASIS_FIELDS
-        }
-        sizes = [
-            sum(len(cache[t]["_groups"][1]["amp"][j]) for t in tiles) for j in range(len(levels))
+        gkey = ("_levels", k, phi_ref)
+        got = box.get(gkey)
+        if got is None:
+            k2 = 2.0 * self.imaging.k0_per_mm
+            need = node_groups(box["swing"] * (k2 * phi_ref), k, levels=_NODE_LEVELS)
+            got = box[gkey] = np.searchsorted(np.asarray(levels), need).astype(np.int8)
+        return levels, got
+
+    def _grouped(self, box: dict, idx: np.ndarray, k: int, phi_ref: float):
+        """The selected scatterers ``idx`` (box order) ordered by group, each group in box
+        order (a stable radix sort of an int8 key), and the groups ``(n, start, stop)``."""
+        levels, level_of = self._box_levels(box, k, phi_ref)
+        lev = level_of[idx]
+        perm = np.argsort(lev, kind="stable")
+        bounds = np.cumsum([0, *np.bincount(lev, minlength=len(levels)).tolist()]).tolist()
+        groups = [
+            (n, bounds[i], bounds[i + 1]) for i, n in enumerate(levels) if bounds[i + 1] > bounds[i]
         ]
-        return levels, parts, sizes
+        return perm, groups
 
     def _add_tile_basis(self, tiles: list[tuple]) -> None:
         """Compute the shear basis of these tiles' scatterers in one batch.
@@ -467,12 +437,9 @@ class SimWorld:
         if not tiles:
             self._empty_basis = fields
 
-    def _slab_candidates(self, rotation, position, *, groups=None) -> tuple[dict, np.ndarray]:
+    def _slab_candidates(self, rotation, position) -> tuple[dict, np.ndarray]:
         """The box's shear basis and the indices of its scatterers near the slab
-        (a coarse float32 cut on the elevation: most of the box is outside the slab).
-
-        ``groups=(k, phi_ref)`` gives the box sorted by the nodes each scatterer needs
-        (see :meth:`_box_basis`)."""
+        (a coarse float32 cut on the elevation: most of the box is outside the slab)."""
         ext = self.imaging.elevation_extent_mm
         x_lo, x_hi, zz_lo, zz_hi = self._slab_bounds()
         corners = np.array(
@@ -482,7 +449,7 @@ class SimWorld:
         y_axis = rotation[:, 1]
         _key, tiles = self.tissue.box_tiles(world_c.min(axis=0), world_c.max(axis=0))
         tiles = self._covering_tiles(self._slab_tiles(tiles, y_axis, position))
-        box = self._box_basis(tiles, list(tiles), groups)
+        box = self._box_basis(tiles, list(tiles))
         qy = box["xyz32"] @ y_axis.astype(np.float32) - np.float32(position @ y_axis)
         return box, np.flatnonzero(np.abs(qy) <= ext + 0.25)
 
@@ -507,8 +474,8 @@ class SimWorld:
         relative order in a larger set), so the images do not depend on which box held
         them."""
         got = self._basis
-        if got is not None and got[0][0] != tiles and self._basis_tiles.issuperset(tiles):
-            return got[0][0]
+        if got is not None and got[0] != tiles and self._basis_tiles.issuperset(tiles):
+            return got[0]
         return tiles
 
     def _slab_scatterers(self, rotation, position):
@@ -545,13 +512,13 @@ class SimWorld:
         k = len(phis)
         phi_ref = float(np.max(np.abs(phis))) if k else 0.0
         grouped = not (phi_ref == 0.0 or k <= 3)
-        box, sel = self._slab_candidates(
-            rotation, position, groups=(k, phi_ref) if grouped else None
-        )
+        box, sel = self._slab_candidates(rotation, position)
         # a pure translation (the translation axis of a closed loop) needs no rotation
         turned = not np.array_equal(rotation, np.eye(3))
         if self._kernels is not None:
-            return self._tissue_points_compiled(box, sel, rotation, position, turned, k, grouped)
+            return self._tissue_points_compiled(
+                box, sel, rotation, position, turned, k, grouped, phi_ref
+            )
         q = box["xyz"][sel] - position
         if turned:
             q = q @ rotation
@@ -565,15 +532,14 @@ class SimWorld:
         ok &= cols >= 1
         ok &= cols < wp - 2
         order = np.flatnonzero(ok)
+        if grouped:
+            perm, groups = self._grouped(box, sel[order], k, phi_ref)
+            order = order[perm]
+        else:
+            groups = [(k, 0, order.size)] if order.size else []
         idx = sel[order]
         # contiguous columns from here on (the lateral position is in ``cols``)
         qy, qz, rows, cols = qy[order], qz[order], rows[order], cols[order]
-        if grouped:  # the box is sorted by group: each group is a run of idx
-            b = np.searchsorted(idx, box["level_starts"]).tolist()
-            levels = box["levels"].tolist()
-            groups = [(n, b[i], b[i + 1]) for i, n in enumerate(levels) if b[i + 1] > b[i]]
-        else:
-            groups = [(k, 0, idx.size)] if idx.size else []
         r0 = np.floor(rows)
         c0 = np.floor(cols)
         rot32 = rotation.astype(np.float32)
@@ -597,7 +563,9 @@ class SimWorld:
             "fc": (cols - c0).astype(np.float32),
         }
 
-    def _tissue_points_compiled(self, box, sel, rotation, position, turned, k, grouped):
+    def _tissue_points_compiled(
+        self, box, sel, rotation, position, turned, k, grouped, phi_ref
+    ):
         """:meth:`_tissue_points` by the compiled kernel (see :mod:`._kernels`)."""
         im = self.imaging
         dz, dx = self._px
@@ -613,10 +581,9 @@ class SimWorld:
         names = ("idx", "qy", "qz", "gain", "rho", "tang", "base", "b0", "b1", "cell", "fr", "fc")
         pts = {name: v[..., :m] for name, v in zip(names, arrays, strict=True)}
         idx = pts.pop("idx")
-        if grouped:  # the box is sorted by group: each group is a run of idx
-            b = np.searchsorted(idx, box["level_starts"]).tolist()
-            levels = box["levels"].tolist()
-            groups = [(n, b[i], b[i + 1]) for i, n in enumerate(levels) if b[i + 1] > b[i]]
+        if grouped:
+            perm, groups = self._grouped(box, idx, k, phi_ref)
+            pts = {name: v[..., perm] for name, v in pts.items()}
         else:
             groups = [(k, 0, idx.size)] if idx.size else []
         pts["groups"] = groups
