@@ -15,6 +15,7 @@ __all__ = [
     "combine_cell_moments",
     "fourier_shift",
     "log_compress",
+    "log_constants",
     "node_groups",
     "nodes_needed",
     "psf_transfer",
@@ -241,11 +242,23 @@ def fourier_shift(iq: np.ndarray, shifts_px: np.ndarray, k0_dz: float) -> np.nda
     return (out * carrier[:, None, None]).astype(np.complex64)
 
 
+def log_constants(reference: float, dynamic_range_db: float) -> tuple[np.float32, ...]:
+    """The float32 constants of :func:`log_compress`: ``10 / ln 10``, ``20 log10(ref)``,
+    the dynamic range and ``255 / DR``."""
+    return (
+        np.float32(10.0 / math.log(10.0)),
+        np.float32(20 * math.log10(reference)),
+        np.float32(dynamic_range_db),
+        np.float32(255.0 / dynamic_range_db),
+    )
+
+
 def log_compress(iq, *, reference: float, dynamic_range_db: float) -> np.ndarray:
     """Envelope and log compression to grey levels in [0, 255] (float32).
 
     ``reference`` is the envelope mapped to 255; ``dynamic_range_db`` below it maps to 0.
     """
+    ln_to_db, ref_db, dr_db, scale = log_constants(reference, dynamic_range_db)
     re = iq.real
     p = np.multiply(re, re, dtype=np.float32)
     im = iq.imag
@@ -255,8 +268,8 @@ def log_compress(iq, *, reference: float, dynamic_range_db: float) -> np.ndarray
     # log10 is not (2.5x slower measured, the same to a few float32 ulps)
     np.maximum(p, np.float32(1e-30), out=p)
     np.log(p, out=p)
-    p *= np.float32(10.0 / math.log(10.0))
-    p -= np.float32(20 * math.log10(reference))
-    p += np.float32(dynamic_range_db)
-    p *= np.float32(255.0 / dynamic_range_db)
+    p *= ln_to_db
+    p -= ref_db
+    p += dr_db
+    p *= scale
     return np.clip(p, 0.0, 255.0, out=p)

@@ -8,7 +8,8 @@ numba installed (``pip install "vibalign[fast]"``) and ``VIBALIGN_SIM_KERNELS=nu
   weight and slope, depth carrier, splat cell), one pass per scatterer instead of some
   thirty numpy passes;
 * the tissue splat at the Chebyshev nodes (shear displacement, beam and carrier update,
-  bilinear splat), without the four moment grids of the numpy path.
+  bilinear splat), without the four moment grids of the numpy path;
+* the grey frames (noise, log compression, rounding), one pass per pixel.
 
 Both do the numpy path's arithmetic in the same precisions (float64 positions,
 float32 displacements and weights), but not always in the same order (the splat adds
@@ -209,10 +210,43 @@ def _compiled():
                     g[j + wp] += vr - vr * c
                     g[j + wp + 1] += vr * c
 
+    @jit
+    def grey_frames(
+        out, iq, elec, e_pick, e_r, e_c, grab, g_pick, g_r, g_c, has_grab,
+        ln_to_db, ref_db, dr_db, scale,
+    ):  # fmt: skip
+        """8-bit frames as :meth:`SimWorld._to_grey`: shifted noise windows of the scaled,
+        tiled pools, log compression, grabber noise, rounding; one pass per pixel."""
+        n, h, w = iq.shape
+        tiny = f32(1e-30)
+        zero = f32(0.0)
+        top = f32(255.0)
+        for i in range(n):
+            ep, er, ec = e_pick[i], e_r[i], e_c[i]
+            gp, gr, gc = g_pick[i], g_r[i], g_c[i]
+            for r in range(h):
+                for c in range(w):
+                    v = elec[ep, er + r, ec + c] + iq[i, r, c]
+                    p = v.real * v.real
+                    p += v.imag * v.imag
+                    p = max(p, tiny)
+                    p = math.log(p)
+                    p *= ln_to_db
+                    p -= ref_db
+                    p += dr_db
+                    p *= scale
+                    p = min(max(p, zero), top)
+                    if has_grab:
+                        p += grab[gp, gr + r, gc + c]
+                    p = np.rint(p)
+                    p = min(max(p, zero), top)
+                    out[i, r, c] = np.uint8(p)
+
     class _Kernels:
         pass
 
     ns = _Kernels()
     ns.slab_setup = slab_setup
     ns.splat_nodes = splat_nodes
+    ns.grey_frames = grey_frames
     return ns

@@ -28,6 +28,7 @@ from ._imaging import (
     combine_cell_moments,
     fourier_shift,
     log_compress,
+    log_constants,
     node_groups,
     nodes_needed,
     psf_transfer,
@@ -959,25 +960,32 @@ class SimWorld:
             pools = self._pools = (elec, grab)
         return pools
 
-    def _noise_windows(self, pool: np.ndarray, n: int, rng: np.random.Generator):
+    def _noise_offsets(self, pool: np.ndarray, n: int, rng: np.random.Generator):
         """Where ``n`` noise frames come from: pool fields at random circular shifts.
 
         The fields are white, so a shifted field is uncorrelated, pixel by pixel, with the
-        unshifted one: each frame gets fresh noise at the cost of a copy.  Yields, per
-        frame, the shifted field as a view of the field tiled 2 x 2 (``np.roll`` without
-        the copy).
+        unshifted one: each frame gets fresh noise at the cost of a copy.  Returns, per
+        frame, the field and the corner of the shifted field in the field tiled 2 x 2
+        (``np.roll`` without the copy):
+        ``np.roll(f, (sy, sx))[r, c] = f[r - sy, c - sx] = tiled[h - sy + r, w - sx + c]``.
         """
         p, h, w = pool.shape
         pick = rng.integers(0, p, n)
         sy = rng.integers(0, h, n)
         sx = rng.integers(0, w, n)
-        tiled = self._tiled_pools.get(id(pool))
-        if tiled is None:
-            tiled = self._tiled_pools[id(pool)] = np.tile(pool, (1, 2, 2))
-        for i in range(n):
-            # np.roll(f, (sy, sx))[r, c] = f[r - sy, c - sx] = tiled[h - sy + r, w - sx + c]
-            r0, c0 = h - sy[i], w - sx[i]
-            yield tiled[pick[i], r0 : r0 + h, c0 : c0 + w]
+        return pick, h - sy, w - sx
+
+    def _scaled_tiled(self, pool: np.ndarray, scale: np.float32) -> np.ndarray:
+        """The pool times ``scale``, tiled 2 x 2 (kept per world: the scale is fixed once
+        the echo levels are calibrated)."""
+        key = (id(pool), float(scale))
+        got = self._tiled_pools.get(key)
+        if got is None:
+            self._tiled_pools.clear()  # a new scale replaces the old one
+            got = np.tile(pool, (1, 2, 2))
+            got *= scale
+            self._tiled_pools[key] = got
+        return got
 
     def _to_grey(self, iq: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """8-bit frames: electronic noise, log compression, frame-grabber noise, rounding.
@@ -986,26 +994,35 @@ class SimWorld:
         element-wise operations in the same order as on the whole stack)."""
         im = self.imaging
         elec, grab = self._noise_pools()
-        n = iq.shape[0]
+        n, h, w = iq.shape
         sig = np.float32(self._speckle_rms * 10 ** (im.noise_db / 20.0))
         ref = self._speckle_rms * 10 ** (im.gain_db / 20.0)
-        # the electronic noise's shifts are drawn before the grabber's (the generators
-        # draw all their shifts at their first frame)
-        elec_fields = self._noise_windows(elec, n, rng)
-        noisy = np.empty(iq.shape[1:], np.complex64)
-        np.multiply(next(elec_fields), sig, out=noisy)
-        grab_fields = self._noise_windows(grab, n, rng) if im.grabber_noise else None
         gn = np.float32(im.grabber_noise)
-        tmp = np.empty(iq.shape[1:], np.float32)
+        # the electronic noise's shifts are drawn before the grabber's
+        e_pick, e_r, e_c = self._noise_offsets(elec, n, rng)
+        elec_t = self._scaled_tiled(elec, sig)
+        if im.grabber_noise:
+            g_pick, g_r, g_c = self._noise_offsets(grab, n, rng)
+            grab_t = self._scaled_tiled(grab, gn)
+        if self._kernels is not None:
+            if not im.grabber_noise:
+                g_pick = g_r = g_c = np.zeros(n, np.int64)
+                grab_t = np.zeros((1, 2 * h, 2 * w), np.float32)
+            out = np.empty(iq.shape, np.uint8)
+            self._kernels.grey_frames(
+                out, iq, elec_t, e_pick, e_r, e_c, grab_t, g_pick, g_r, g_c,
+                bool(im.grabber_noise), *log_constants(ref, im.dynamic_range_db),
+            )  # fmt: skip
+            return out
+        noisy = np.empty(iq.shape[1:], np.complex64)
         out = np.empty(iq.shape, np.uint8)
         for i in range(n):
-            if i:
-                np.multiply(next(elec_fields), sig, out=noisy)
-            noisy += iq[i]
+            r0, c0 = e_r[i], e_c[i]
+            np.add(elec_t[e_pick[i], r0 : r0 + h, c0 : c0 + w], iq[i], out=noisy)
             g = log_compress(noisy, reference=ref, dynamic_range_db=im.dynamic_range_db)
-            if grab_fields is not None:
-                np.multiply(next(grab_fields), gn, out=tmp)
-                g += tmp
+            if im.grabber_noise:
+                r0, c0 = g_r[i], g_c[i]
+                g += grab_t[g_pick[i], r0 : r0 + h, c0 : c0 + w]
             np.rint(g, out=g)
             np.clip(g, 0, 255, out=g)
             out[i] = g
