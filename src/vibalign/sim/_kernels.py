@@ -9,7 +9,8 @@ numba installed (``pip install "vibalign[fast]"``) and ``VIBALIGN_SIM_KERNELS=nu
   thirty numpy passes;
 * the tissue splat at the Chebyshev nodes (shear displacement, beam and carrier update,
   bilinear splat), without the four moment grids of the numpy path;
-* the grey frames (noise, log compression, rounding), one pass per pixel.
+* the grey frames (noise, log compression, rounding): two passes per pixel around
+  numpy's vectorised ``log``.
 
 Both do the numpy path's arithmetic in the same precisions (float64 positions,
 float32 displacements and weights), but not always in the same order (the splat adds
@@ -211,36 +212,36 @@ def _compiled():
                     g[j + wp + 1] += vr * c
 
     @jit
-    def grey_frames(
-        out, iq, elec, e_pick, e_r, e_c, grab, g_pick, g_r, g_c, has_grab,
-        ln_to_db, ref_db, dr_db, scale,
-    ):  # fmt: skip
-        """8-bit frames as :meth:`SimWorld._to_grey`: shifted noise windows of the scaled,
-        tiled pools, log compression, grabber noise, rounding; one pass per pixel."""
-        n, h, w = iq.shape
+    def noisy_power(power, iq, elec, er, ec):
+        """``max(|iq + noise|^2, 1e-30)`` of one frame, the noise a window of the scaled,
+        tiled pool field ``elec`` at corner ``(er, ec)``."""
+        h, w = iq.shape
         tiny = f32(1e-30)
+        for r in range(h):
+            for c in range(w):
+                v = elec[er + r, ec + c] + iq[r, c]
+                p = v.real * v.real
+                p += v.imag * v.imag
+                power[r, c] = max(p, tiny)
+
+    @jit
+    def grey_levels(out, log_power, grab, gr, gc, has_grab, ln_to_db, ref_db, dr_db, scale):
+        """8-bit grey levels of one frame from ``ln(power)``: the log compression's
+        scaling and clip, the grabber noise window, rounding and clip (as numpy does)."""
+        h, w = log_power.shape
         zero = f32(0.0)
         top = f32(255.0)
-        for i in range(n):
-            ep, er, ec = e_pick[i], e_r[i], e_c[i]
-            gp, gr, gc = g_pick[i], g_r[i], g_c[i]
-            for r in range(h):
-                for c in range(w):
-                    v = elec[ep, er + r, ec + c] + iq[i, r, c]
-                    p = v.real * v.real
-                    p += v.imag * v.imag
-                    p = max(p, tiny)
-                    p = math.log(p)
-                    p *= ln_to_db
-                    p -= ref_db
-                    p += dr_db
-                    p *= scale
-                    p = min(max(p, zero), top)
-                    if has_grab:
-                        p += grab[gp, gr + r, gc + c]
-                    p = np.rint(p)
-                    p = min(max(p, zero), top)
-                    out[i, r, c] = np.uint8(p)
+        for r in range(h):
+            for c in range(w):
+                p = log_power[r, c] * ln_to_db
+                p -= ref_db
+                p += dr_db
+                p *= scale
+                p = min(max(p, zero), top)
+                if has_grab:
+                    p += grab[gr + r, gc + c]
+                p = np.rint(p)
+                out[r, c] = np.uint8(min(max(p, zero), top))
 
     class _Kernels:
         pass
@@ -248,5 +249,6 @@ def _compiled():
     ns = _Kernels()
     ns.slab_setup = slab_setup
     ns.splat_nodes = splat_nodes
-    ns.grey_frames = grey_frames
+    ns.noisy_power = noisy_power
+    ns.grey_levels = grey_levels
     return ns

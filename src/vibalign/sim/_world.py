@@ -139,7 +139,7 @@ class SimWorld:
         self._basis: tuple[tuple, dict] | None = None  # the last box's shear basis
         self._basis_tiles: set[tuple] = set()  # and its tiles
         self._tile_basis: OrderedDict[tuple, dict[str, np.ndarray]] = OrderedDict()
-        self._tiled_pools: dict[int, np.ndarray] = {}
+        self._tiled_pools: dict[int, tuple[float, np.ndarray]] = {}
         self._speckle_rms = 1.0
         self._needle_gain = 1.0
         self._kernels = kernels()  # None: the numpy path
@@ -978,14 +978,12 @@ class SimWorld:
     def _scaled_tiled(self, pool: np.ndarray, scale: np.float32) -> np.ndarray:
         """The pool times ``scale``, tiled 2 x 2 (kept per world: the scale is fixed once
         the echo levels are calibrated)."""
-        key = (id(pool), float(scale))
-        got = self._tiled_pools.get(key)
-        if got is None:
-            self._tiled_pools.clear()  # a new scale replaces the old one
-            got = np.tile(pool, (1, 2, 2))
-            got *= scale
-            self._tiled_pools[key] = got
-        return got
+        got = self._tiled_pools.get(id(pool))
+        if got is None or got[0] != float(scale):
+            tiled = np.tile(pool, (1, 2, 2))
+            tiled *= scale
+            got = self._tiled_pools[id(pool)] = (float(scale), tiled)
+        return got[1]
 
     def _to_grey(self, iq: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """8-bit frames: electronic noise, log compression, frame-grabber noise, rounding.
@@ -1009,10 +1007,15 @@ class SimWorld:
                 g_pick = g_r = g_c = np.zeros(n, np.int64)
                 grab_t = np.zeros((1, 2 * h, 2 * w), np.float32)
             out = np.empty(iq.shape, np.uint8)
-            self._kernels.grey_frames(
-                out, iq, elec_t, e_pick, e_r, e_c, grab_t, g_pick, g_r, g_c,
-                bool(im.grabber_noise), *log_constants(ref, im.dynamic_range_db),
-            )  # fmt: skip
+            power = np.empty((h, w), np.float32)
+            consts = log_constants(ref, im.dynamic_range_db)
+            for i in range(n):
+                self._kernels.noisy_power(power, iq[i], elec_t[e_pick[i]], e_r[i], e_c[i])
+                np.log(power, out=power)  # numpy's vectorised float32 log
+                self._kernels.grey_levels(
+                    out[i], power, grab_t[g_pick[i]], g_r[i], g_c[i], bool(im.grabber_noise),
+                    *consts,
+                )  # fmt: skip
             return out
         noisy = np.empty(iq.shape[1:], np.complex64)
         out = np.empty(iq.shape, np.uint8)
