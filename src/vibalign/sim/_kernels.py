@@ -68,15 +68,37 @@ def _compiled():
     @jit
     def slab_setup(
         xyz, sel, position, rot, turned, ext_cut, row_scale, row_off, col_scale, col_off,
-        hp, wp, table, bz0, bdz, bdy, extent, amp, gain, rho, tang, k2,
+        hp, wp, table, bz0, bdz, bdy, extent, amp, gain, rho, tang, k2, level_of, n_levels,
     ):  # fmt: skip
         """Per candidate scatterer: the probe-frame cut and everything the splat needs.
 
-        Returns the kept count and fills (in candidate order) idx, qy, qz (float32),
-        gain, rho/tang (3, n) in the probe frame, b0/b1 (complex64 as float32 pairs),
-        base, cell, fr, fc."""
+        Returns the kept count per node group (``level_of``: each box scatterer's group)
+        and, group by group, each group in candidate order: idx, qy, qz (float32), gain,
+        rho/tang (3, n) in the probe frame, base, b0, b1 (complex64), cell, fr, fc."""
         n = sel.shape[0]
         nz, ny = table.shape
+        # pass 1: the cut, and the size of each group
+        keep = np.zeros(n, np.bool_)
+        counts = np.zeros(n_levels, np.int64)
+        for j in range(n):
+            s = sel[j]
+            dx_ = xyz[s, 0] - position[0]
+            dy_ = xyz[s, 1] - position[1]
+            dz_ = xyz[s, 2] - position[2]
+            if turned:
+                qx = dx_ * rot[0, 0] + dy_ * rot[1, 0] + dz_ * rot[2, 0]
+                qy = dx_ * rot[0, 1] + dy_ * rot[1, 1] + dz_ * rot[2, 1]
+                qz = dx_ * rot[0, 2] + dy_ * rot[1, 2] + dz_ * rot[2, 2]
+            else:
+                qx, qy, qz = dx_, dy_, dz_
+            rows = qz * row_scale + row_off
+            cols = qx * col_scale + col_off
+            if abs(qy) <= ext_cut and rows >= 1 and rows < hp - 2 and cols >= 1 and cols < wp - 2:
+                keep[j] = True
+                counts[level_of[s]] += 1
+        start = np.zeros(n_levels, np.int64)
+        for lv in range(1, n_levels):
+            start[lv] = start[lv - 1] + counts[lv - 1]
         idx = np.empty(n, np.int64)
         qy32 = np.empty(n, np.float32)
         qz32 = np.empty(n, np.float32)
@@ -95,7 +117,12 @@ def _compiled():
         inv_dy32 = f32(1.0 / bdy)
         m = 0
         for j in range(n):
+            if not keep[j]:
+                continue
             s = sel[j]
+            lv = level_of[s]
+            m = start[lv]
+            start[lv] += 1
             dx_ = xyz[s, 0] - position[0]
             dy_ = xyz[s, 1] - position[1]
             dz_ = xyz[s, 2] - position[2]
@@ -107,10 +134,6 @@ def _compiled():
                 qx, qy, qz = dx_, dy_, dz_
             rows = qz * row_scale + row_off
             cols = qx * col_scale + col_off
-            if not (abs(qy) <= ext_cut and rows >= 1 and rows < hp - 2):
-                continue
-            if not (cols >= 1 and cols < wp - 2):
-                continue
             idx[m] = s
             qy32[m] = qy
             qz32[m] = qz
@@ -159,8 +182,7 @@ def _compiled():
             cell[m] = int(r0) * wp + int(c0)
             fr[m] = rows - r0
             fc[m] = cols - c0
-            m += 1
-        return m, idx, qy32, qz32, g_out, rho_out, tang_out, base, b0, b1, cell, fr, fc
+        return counts, idx, qy32, qz32, g_out, rho_out, tang_out, base, b0, b1, cell, fr, fc
 
     @jit
     def splat_nodes(
@@ -176,6 +198,8 @@ def _compiled():
         sixth = f32(1.0 / 6.0)
         c24 = f32(1.0 / 24.0)
         half = f32(0.5)
+        s3, s5, s7, s9 = f32(-1 / 6), f32(1 / 120), f32(-1 / 5040), f32(1 / 362880)
+        c2, c4, c6, c8, c10 = f32(-0.5), f32(1 / 24), f32(-1 / 720), f32(1 / 40320), f32(-1 / 3628800)
         for a in range(0, n, run):
             e = min(n, a + run)
             for kk in range(k):
@@ -196,7 +220,16 @@ def _compiled():
                     v = b0[i] + b1[i] * d_y
                     if phi != 0:
                         ph = k2f * d_z
-                        v = v * np.complex64(complex(math.cos(ph), -math.sin(ph)))
+                        if abs(ph) <= one:
+                            # a small phase (all but the needle's neighbours): Taylor series
+                            # to degree 9/10, error below float32 rounding (1/11! at 1 rad)
+                            x2 = ph * ph
+                            sn = ph * (one + x2 * (s3 + x2 * (s5 + x2 * (s7 + x2 * s9))))
+                            cs = one + x2 * (c2 + x2 * (c4 + x2 * (c6 + x2 * (c8 + x2 * c10))))
+                        else:
+                            sn = math.sin(ph)
+                            cs = math.cos(ph)
+                        v = v * np.complex64(complex(cs, -sn))
                     r = fr[i] + d_z * inv_dz
                     c = fc[i] + d_x * inv_dx
                     sr = np.floor(r)

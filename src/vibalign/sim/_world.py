@@ -572,23 +572,34 @@ class SimWorld:
         dz, dx = self._px
         hp, wp = self._padded
         beam = self._beam
-        m, *arrays = self._kernels.slab_setup(
+        if grouped:
+            levels, level_of = self._box_levels(box, k, phi_ref)
+        else:
+            levels, level_of = [k], self._no_levels(box)
+        counts, *arrays = self._kernels.slab_setup(
             box["xyz"], sel, np.asarray(position, np.float64), np.asarray(rotation, np.float64),
             turned, im.elevation_extent_mm + 0.2, 1.0 / dz, -im.depth_range_mm[0] / dz + self._mz,
             1.0 / dx, 0.5 * im.width_mm / dx - 0.5 + self._mx, hp, wp, beam.table,
             float(beam.z[0]), float(beam._dz), float(beam._dy), beam.extent_mm,
             box["amp"], box["gain"], box["rho"], box["tang"], 2.0 * im.k0_per_mm,
+            level_of, len(levels),
         )  # fmt: skip
+        bounds = np.cumsum([0, *counts.tolist()]).tolist()
         names = ("idx", "qy", "qz", "gain", "rho", "tang", "base", "b0", "b1", "cell", "fr", "fc")
-        pts = {name: v[..., :m] for name, v in zip(names, arrays, strict=True)}
-        idx = pts.pop("idx")
-        if grouped:
-            perm, groups = self._grouped(box, idx, k, phi_ref)
-            pts = {name: v[..., perm] for name, v in pts.items()}
-        else:
-            groups = [(k, 0, idx.size)] if idx.size else []
-        pts["groups"] = groups
+        pts = {name: v[..., : bounds[-1]] for name, v in zip(names, arrays, strict=True)}
+        del pts["idx"]
+        pts["groups"] = [
+            (n, bounds[i], bounds[i + 1]) for i, n in enumerate(levels) if bounds[i + 1] > bounds[i]
+        ]
         return pts
+
+    @staticmethod
+    def _no_levels(box: dict) -> np.ndarray:
+        """One group for all the box's scatterers (kept with the box)."""
+        got = box.get("_no_levels")
+        if got is None:
+            got = box["_no_levels"] = np.zeros(box["amp"].shape, np.int8)
+        return got
 
     def _tissue_grids(self, rotation, position, phis: np.ndarray, *, exact: bool) -> np.ndarray:
         """Splat grids ``(K, Hp, Wp)`` of the tissue at angles ``phis``, each scatterer
