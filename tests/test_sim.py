@@ -414,3 +414,133 @@ def test_tilt_turns_the_plane_about_the_lateral_axis():
     )
     with pytest.raises(InputError, match="tilt_deg"):
         w.misalign(tilt_deg=math.nan)
+
+
+# ---------------------------------------------------------------- per-world caches
+def test_carrier_of_a_large_phase_matches_the_exact_exponential():
+    from vibalign.sim._world import _carrier
+
+    phase = np.random.default_rng(5).uniform(0.0, 2500.0, 20_000)  # 2 k0 z at up to 55 mm
+    got = _carrier(phase)
+    assert got.dtype == np.complex64
+    np.testing.assert_allclose(got, np.exp(-1j * phase), rtol=0, atol=1e-6)
+    small = np.float32([0.0, 0.3, -1.2])
+    np.testing.assert_allclose(_carrier(small), np.exp(-1j * small.astype(float)), atol=1e-7)
+
+
+def test_tile_basis_equals_the_shear_basis():
+    """The per-tile shear basis (one column at a time) is :func:`shear_basis` of the
+    tiles' scatterers, without those inside the shaft or above the skin."""
+    from vibalign.sim._scene import shear_basis
+
+    w = SimWorld.create(seed=2, preset="small")
+    tiles = [(0, 0, 6), (0, -1, 7), (-1, 0, 7)]
+    w._add_tile_basis(tiles)
+    sc = w.scene
+    for t in tiles:
+        pts = w.tissue.tile(t)
+        xyz = pts[:, :3].astype(float)
+        gain, rho, tang = shear_basis(
+            xyz, w.needle, coupling=sc.coupling, decay_power=sc.decay_power,
+            cutoff_mm=sc.cutoff_mm, tip_decay_mm=sc.tip_decay_mm,
+        )  # fmt: skip
+        s_ax = (xyz - w.needle.tip) @ w.needle.direction
+        keep = (pts[:, 3] != 0) & ~((np.sum(rho**2, axis=1) < w.needle.radius**2) & (s_ax <= 0))
+        got = w._tile_basis[t]
+        assert keep.sum() == len(got["amp"]) and keep.sum() < len(pts) + 1
+        np.testing.assert_array_equal(got["xyz"], xyz[keep])
+        np.testing.assert_array_equal(got["amp"], pts[keep, 3])
+        np.testing.assert_allclose(got["gain"], gain[keep], rtol=1e-6)
+        np.testing.assert_allclose(got["rho"], rho[keep], rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(got["tang"], tang[keep], rtol=1e-6, atol=1e-7)
+
+
+def test_cached_box_and_groups_give_the_render_of_a_fresh_world():
+    """A pose rendered after other poses (reused box, cached tile basis and node groups)
+    equals the same pose rendered first by a fresh world, bit for bit."""
+    target = dict(offset_mm=0.8, rotation_deg=4.0)
+    warm = SimWorld.create(seed=4, preset="small")
+    for off, rot in ((0.0, 0.0), (1.6, 0.0), (0.4, 7.0), (0.9, 4.5)):
+        warm.misalign(offset_mm=off, rotation_deg=rot)
+        warm.nodes()
+    warm.misalign(**target)
+    fresh = SimWorld.create(seed=4, preset="small", **target)
+    np.testing.assert_array_equal(warm.nodes()[0], fresh.nodes()[0])
+
+
+def test_node_groups_of_a_selection_are_a_stable_partition():
+    w = SimWorld.create(seed=3, preset="small")
+    box, sel = w._slab_candidates(w.pose.rotation, w.pose.position_mm)
+    k, phi_ref = 10, math.radians(10.0)
+    perm, groups = w._grouped(box, sel, k, phi_ref)
+    levels, level_of = w._box_levels(box, k, phi_ref)
+    lev = level_of[sel]
+    assert sorted(perm.tolist()) == list(range(sel.size))
+    assert [g[0] for g in groups] == [n for i, n in enumerate(levels) if np.any(lev == i)]
+    for n, a, b in groups:
+        part = sel[perm[a:b]]
+        assert np.all(np.diff(part) > 0)  # box order inside a group
+        assert np.all(lev[perm[a:b]] == levels.index(n))
+
+
+def test_grey_frames_equal_the_rolled_noise_fields():
+    """The cached, scaled and tiled noise pools give the frames of np.roll'ed fields."""
+    from vibalign.sim._imaging import log_compress
+
+    w = SimWorld.create(seed=6, preset="small")
+    iq = w.nodes()[0][:3]
+    got = w._to_grey(iq, np.random.default_rng(11))
+    again = w._to_grey(iq, np.random.default_rng(11))  # cached pools
+    np.testing.assert_array_equal(got, again)
+    im = w.imaging
+    elec, grab = w._noise_pools()
+    rng = np.random.default_rng(11)
+    _p, h, wd = elec.shape
+    picks = [rng.integers(0, _p, 3), rng.integers(0, h, 3), rng.integers(0, wd, 3)]
+    gpicks = [rng.integers(0, _p, 3), rng.integers(0, h, 3), rng.integers(0, wd, 3)]
+    sig = np.float32(w._speckle_rms * 10 ** (im.noise_db / 20.0))
+    ref = w._speckle_rms * 10 ** (im.gain_db / 20.0)
+    for i in range(3):
+        e = np.roll(elec[picks[0][i]], (picks[1][i], picks[2][i]), axis=(0, 1)) * sig
+        g = log_compress(e + iq[i], reference=ref, dynamic_range_db=im.dynamic_range_db)
+        gr = np.roll(grab[gpicks[0][i]], (gpicks[1][i], gpicks[2][i]), axis=(0, 1))
+        g += gr * np.float32(im.grabber_noise)
+        np.testing.assert_array_equal(got[i], np.clip(np.rint(g), 0, 255).astype(np.uint8))
+
+
+# ---------------------------------------------------------------- optional compiled kernels
+def test_kernel_setting_is_checked(monkeypatch):
+    from vibalign.sim import _kernels
+
+    monkeypatch.setenv(_kernels.ENV_VAR, "fortran")
+    with pytest.raises(ConfigError, match="VIBALIGN_SIM_KERNELS"):
+        _kernels.kernels()
+    monkeypatch.setenv(_kernels.ENV_VAR, "numpy")
+    assert _kernels.kernels() is None
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        monkeypatch.setenv(_kernels.ENV_VAR, "auto")
+        assert _kernels.kernels() is None  # falls back to numpy
+        monkeypatch.setenv(_kernels.ENV_VAR, "numba")
+        with pytest.raises(ConfigError, match=r"vibalign\[fast\]"):
+            _kernels.kernels()
+
+
+def test_numba_kernels_agree_with_the_numpy_path(monkeypatch):
+    """The compiled path (numba installed) renders the same node images and grey frames
+    as the numpy path within float32 rounding."""
+    pytest.importorskip("numba")
+    from vibalign.sim import _kernels
+
+    worlds = {}
+    for mode in ("numpy", "numba"):
+        monkeypatch.setenv(_kernels.ENV_VAR, mode)
+        w = SimWorld.create(seed=7, preset="small", offset_mm=0.7, rotation_deg=3.0)
+        assert (w._kernels is None) == (mode == "numpy")
+        worlds[mode] = (w.nodes()[0], w.source.acquire(20).frames, w.needle_cnr())
+    (n0, f0, c0), (n1, f1, c1) = worlds["numpy"], worlds["numba"]
+    assert np.abs(n1 - n0).max() < 1e-5 * np.abs(n0).max()
+    diff = np.abs(f1.astype(int) - f0.astype(int))
+    assert diff.max() <= 1 and np.mean(diff > 0) < 1e-3
+    assert c1 == pytest.approx(c0, abs=1e-3)
