@@ -963,10 +963,11 @@ class SimWorld:
             rng = np.random.default_rng([self.seed, 0x9015E])
             h, w = self.imaging.shape
             shape = (self._POOL, h, w)
-            elec = (
-                rng.standard_normal(shape, dtype=np.float32)
-                + 1j * rng.standard_normal(shape, dtype=np.float32)
-            ).astype(np.complex64) / np.float32(math.sqrt(2.0))
+            # (re + 1j im) / sqrt(2), formed in complex64 (no complex128 temporaries)
+            elec = np.empty(shape, np.complex64)
+            elec.real = rng.standard_normal(shape, dtype=np.float32)
+            elec.imag = rng.standard_normal(shape, dtype=np.float32)
+            elec /= np.float32(math.sqrt(2.0))
             grab = rng.standard_normal(shape, dtype=np.float32)
             pools = self._pools = (elec, grab)
         return pools
