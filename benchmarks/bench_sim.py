@@ -6,7 +6,13 @@ same pose (node interpolation, noise, log compression, 8-bit).  Wall-clock and p
 CPU times are both reported; the machine's load average is recorded because the CPU may
 be shared.  Writes ``benchmarks/results/sim.json``.
 
+``--baseline-src DIR`` measures another version of the code side by side: each round
+runs this benchmark once in a subprocess on ``DIR`` (e.g. ``/work/main/src``) and once
+on this checkout's ``src``, alternately, and reports the medians over the rounds and
+their ratios (the simulator's kernels follow ``VIBALIGN_SIM_KERNELS`` in both).
+
     .venv/bin/python benchmarks/bench_sim.py [--reps 10]
+    .venv/bin/python benchmarks/bench_sim.py --reps 5 --rounds 3 --baseline-src ../main/src
 """
 
 from __future__ import annotations
@@ -15,6 +21,8 @@ import argparse
 import json
 import os
 import platform
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -72,10 +80,75 @@ def bench(preset: str, reps: int, frames: int = 60) -> dict:
     }
 
 
+_SIDE_BY_SIDE = (
+    ("create_s", "create s"),
+    ("acquisition_after_move_s", "60 after move s"),
+    ("acquisition_after_move_cpu_s", "(cpu s)"),
+    ("acquisition_warm_s", "60 warm s"),
+)
+
+
+def _child(src: Path, reps: int) -> list[dict]:
+    env = {**os.environ, "PYTHONPATH": str(src)}
+    cmd = [sys.executable, __file__, "--reps", str(reps), "--child"]
+    out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+    return json.loads(out.stdout)
+
+
+def side_by_side(baseline: Path, reps: int, rounds: int) -> dict:
+    """Alternate runs of the baseline source and this checkout's: medians and ratios."""
+    here = Path(__file__).resolve().parents[1] / "src"
+    runs: dict[str, list[list[dict]]] = {"baseline": [], "this": []}
+    load_before = os.getloadavg()
+    for _ in range(rounds):
+        runs["baseline"].append(_child(baseline, reps))
+        runs["this"].append(_child(here, reps))
+    load_after = os.getloadavg()
+    table = []
+    for i, preset in enumerate(("default", "small")):
+        row = {"preset": preset}
+        for key, _label in _SIDE_BY_SIDE:
+            b = float(np.median([r[i][key] for r in runs["baseline"]]))
+            t = float(np.median([r[i][key] for r in runs["this"]]))
+            row[key] = {"baseline": b, "this": t, "ratio": t / b}
+        table.append(row)
+    print(f"side by side, {rounds} rounds (medians), baseline {baseline} vs {here}")
+    print(f"{'preset':>8} " + " ".join(f"{label:>24}" for _k, label in _SIDE_BY_SIDE))
+    for row in table:
+        cells = [
+            f"{row[k]['baseline']:7.3f} -> {row[k]['this']:6.3f} {row[k]['ratio']:5.2f}x"
+            for k, _l in _SIDE_BY_SIDE
+        ]
+        print(f"{row['preset']:>8} " + " ".join(f"{c:>24}" for c in cells))
+    print(f"load average before/after: {load_before[0]:.2f} / {load_after[0]:.2f}")
+    return {
+        "side_by_side": table,
+        "runs": runs,
+        "baseline_src": str(baseline),
+        "this_src": str(here),
+        "kernels": os.environ.get("VIBALIGN_SIM_KERNELS", "numpy"),
+        "load_average_before": load_before,
+        "load_average_after": load_after,
+    }
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=10)
+    ap.add_argument("--baseline-src", type=Path, default=None)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.child:
+        print(json.dumps([bench(p, args.reps) for p in ("default", "small")]))
+        return 0
+    if args.baseline_src is not None:
+        result = side_by_side(args.baseline_src.resolve(), args.reps, args.rounds)
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        out = RESULTS / "sim-side-by-side.json"
+        out.write_text(json.dumps(result, indent=2) + "\n")
+        print(f"wrote {out}")
+        return 0
     load_before = os.getloadavg()
     rows = [bench(p, args.reps) for p in ("default", "small")]
     load_after = os.getloadavg()
@@ -105,6 +178,7 @@ def main(argv=None) -> int:
                 "machine": platform.machine(),
                 "python": platform.python_version(),
                 "numpy": np.__version__,
+                "kernels": os.environ.get("VIBALIGN_SIM_KERNELS", "numpy"),
             },
             indent=2,
         )

@@ -2,8 +2,9 @@
 
 The numpy code in :mod:`._world` is the reference and the default tested path.  With
 numba installed (``pip install "vibalign[fast]"``) and ``VIBALIGN_SIM_KERNELS=numba``
-(or ``auto``, which uses numba when it imports), two loops run compiled instead:
+(or ``auto``, which uses numba when it imports), these loops run compiled instead:
 
+* the shear basis of a world's tissue tiles (once per tile);
 * the slab's scatterer set-up per pose (probe-frame position, cut to the grid, beam
   weight and slope, depth carrier, splat cell), one pass per scatterer instead of some
   thirty numpy passes;
@@ -276,12 +277,60 @@ def _compiled():
                 p = np.rint(p)
                 out[r, c] = np.uint8(min(max(p, zero), top))
 
+    @jit
+    def tile_basis(pts, owner, tip, d, a, coupling, decay_power, cutoff, tip_decay):
+        """The shear basis of tile scatterers (``pts`` (N, 4) float32: x, y, z, amplitude),
+        without those above the skin (amplitude 0) or inside the shaft: the kept count and
+        xyz (float64), xyz32, amp, gain, swing, rho, tang, owner (as :func:`shear_basis`;
+        ``cutoff <= 0``: none)."""
+        n = pts.shape[0]
+        xyz = np.empty((n, 3), np.float64)
+        xyz32 = np.empty((n, 3), np.float32)
+        amp = np.empty(n, np.float32)
+        gain_out = np.empty(n, np.float32)
+        swing = np.empty(n, np.float64)
+        rho_out = np.empty((n, 3), np.float32)
+        tang_out = np.empty((n, 3), np.float32)
+        owner_out = np.empty(n, owner.dtype)
+        power = decay_power + 1.0
+        m = 0
+        for i in range(n):
+            if pts[i, 3] == 0:
+                continue
+            x, y, z = np.float64(pts[i, 0]), np.float64(pts[i, 1]), np.float64(pts[i, 2])
+            r0, r1, r2_ = x - tip[0], y - tip[1], z - tip[2]
+            s_ax = r0 * d[0] + r1 * d[1] + r2_ * d[2]
+            p0, p1, p2 = r0 - s_ax * d[0], r1 - s_ax * d[1], r2_ - s_ax * d[2]
+            rr = p0 * p0 + p1 * p1 + p2 * p2
+            if rr < a * a and s_ax <= 0:
+                continue  # inside the steel shaft
+            radial = math.sqrt(rr)
+            r = max(radial, a)
+            g = coupling * (a / r) ** power
+            if cutoff > 0:
+                g = g * math.exp(-(r - a) / cutoff)
+            if s_ax > 0:
+                g = g * math.exp(-max(s_ax, 0.0) / tip_decay)
+            xyz[m, 0], xyz[m, 1], xyz[m, 2] = x, y, z
+            xyz32[m, 0], xyz32[m, 1], xyz32[m, 2] = pts[i, 0], pts[i, 1], pts[i, 2]
+            amp[m] = pts[i, 3]
+            gain_out[m] = g
+            swing[m] = g * radial
+            rho_out[m, 0], rho_out[m, 1], rho_out[m, 2] = p0, p1, p2
+            tang_out[m, 0] = d[1] * p2 - d[2] * p1
+            tang_out[m, 1] = d[2] * p0 - d[0] * p2
+            tang_out[m, 2] = d[0] * p1 - d[1] * p0
+            owner_out[m] = owner[i]
+            m += 1
+        return m, xyz, xyz32, amp, gain_out, swing, rho_out, tang_out, owner_out
+
     class _Kernels:
         pass
 
     ns = _Kernels()
     ns.slab_setup = slab_setup
     ns.splat_nodes = splat_nodes
+    ns.tile_basis = tile_basis
     ns.noisy_power = noisy_power
     ns.grey_levels = grey_levels
     return ns

@@ -394,6 +394,15 @@ class SimWorld:
         parts = [self.tissue.tile(t) for t in tiles] or [np.zeros((0, 4), np.float32)]
         owner = np.repeat(np.arange(len(parts)), [len(p) for p in parts])
         pts = np.concatenate(parts)
+        if self._kernels is not None:
+            m, *arrays = self._kernels.tile_basis(
+                pts, owner, ndl.tip, ndl.direction, ndl.radius, sc.coupling, sc.decay_power,
+                -1.0 if sc.cutoff_mm is None else sc.cutoff_mm, sc.tip_decay_mm,
+            )  # fmt: skip
+            names = ("xyz", "xyz32", "amp", "gain", "swing", "rho", "tang", "owner")
+            fields = {name: v[:m] for name, v in zip(names, arrays, strict=True)}
+            self._store_tile_basis(tiles, fields, fields.pop("owner"), len(parts))
+            return
         tip = ndl.tip.tolist()
         d = ndl.direction.tolist()
         a = ndl.radius
@@ -429,8 +438,11 @@ class SimWorld:
         for i in range(3):
             fields["rho"][:, i] = rho[i][out]
             fields["tang"][:, i] = tang[i][out]
-        owner = owner[out]
-        ends = np.cumsum(np.bincount(owner, minlength=len(parts))).tolist()
+        self._store_tile_basis(tiles, fields, owner[out], len(parts))
+
+    def _store_tile_basis(self, tiles, fields, owner, n_parts) -> None:
+        """Keep the batch's basis per tile (views of the batch's arrays)."""
+        ends = np.cumsum(np.bincount(owner, minlength=n_parts)).tolist()
         starts = [0, *ends[:-1]]
         for i, t in enumerate(tiles):
             a, b = starts[i], ends[i]
