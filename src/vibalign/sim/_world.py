@@ -35,7 +35,7 @@ from ._imaging import (
     splat_iq,
 )
 from ._kernels import kernels
-from ._scene import Tissue, make_needle, needle_reflectors, reflector_positions, shear_basis
+from ._scene import Tissue, make_needle, needle_reflectors, reflector_positions
 
 __all__ = ["SimWorld"]
 
@@ -576,9 +576,7 @@ class SimWorld:
             "fc": (cols - c0).astype(np.float32),
         }
 
-    def _tissue_points_compiled(
-        self, box, sel, rotation, position, turned, k, grouped, phi_ref
-    ):
+    def _tissue_points_compiled(self, box, sel, rotation, position, turned, k, grouped, phi_ref):
         """:meth:`_tissue_points` by the compiled kernel (see :mod:`._kernels`)."""
         im = self.imaging
         dz, dx = self._px
