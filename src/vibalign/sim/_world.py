@@ -295,31 +295,32 @@ class SimWorld:
         """
         im = self.imaging
         h, w = im.shape
-        hp, wp = self._padded
         mz, mx = self._mz, self._mx
         phis = np.asarray(phis, float)
-        grids = np.zeros((len(phis), hp, wp), np.complex64)
         with _one_blas_thread():
-            self._splat_all(
-                grids, rotation, position, phis, tissue, needle, phi_ref, exact, reference
+            grids = self._splat_all(
+                rotation, position, phis, tissue, needle, phi_ref, exact, reference
             )
-        spec = scipy.fft.fft2(grids, axes=(1, 2), workers=-1)
+        # in place: the grids and their spectra are not used again
+        spec = scipy.fft.fft2(grids, axes=(1, 2), workers=-1, overwrite_x=True)
         spec *= self._H[None]
-        iq = scipy.fft.ifft2(spec, axes=(1, 2), workers=-1).astype(np.complex64, copy=False)
+        iq = scipy.fft.ifft2(spec, axes=(1, 2), workers=-1, overwrite_x=True)
+        iq = iq.astype(np.complex64, copy=False)
         if padded:
             return iq
         return np.ascontiguousarray(iq[:, mz : mz + h, mx : mx + w])
 
-    def _splat_all(
-        self, grids, rotation, position, phis, tissue, needle, phi_ref, exact, reference
-    ):
-        if tissue:
-            if reference:
+    def _splat_all(self, rotation, position, phis, tissue, needle, phi_ref, exact, reference):
+        """The splat grids ``(K, Hp, Wp)`` of the tissue and the needle."""
+        if tissue and not reference:
+            grids = self._tissue_grids(rotation, position, phis, exact=exact)
+        else:
+            grids = np.zeros((len(phis), *self._padded), np.complex64)
+            if tissue:
                 self._tissue_reference(grids, rotation, position, phis, exact=exact)
-            else:
-                grids += self._tissue_grids(rotation, position, phis, exact=exact)
         if needle:
             self._needle_grids(grids, rotation, position, phis, phi_ref)
+        return grids
 
     def _slab_bounds(self) -> tuple[float, float, float, float]:
         """Lateral and depth limits (mm, probe frame) of the padded render grid."""
