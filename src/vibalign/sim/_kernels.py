@@ -13,11 +13,13 @@ numba installed (``pip install "vibalign[fast]"``) and ``VIBALIGN_SIM_KERNELS=nu
 * the grey frames (noise, log compression, rounding): two passes per pixel around
   numpy's vectorised ``log``.
 
-Both do the numpy path's arithmetic in the same precisions (float64 positions,
+They do the numpy path's arithmetic in the same precisions (float64 positions,
 float32 displacements and weights), but not always in the same order (the splat adds
 the four corners directly instead of combining moments; libm's float32 ``sin``/``cos``
-are not numpy's), so the images agree to float32 rounding, not bit for bit
-(``tests/test_sim.py`` checks the agreement when numba is installed).
+are not numpy's, and a carrier phase under 1 rad is a Taylor series), so the images
+agree to float32 rounding, not bit for bit (``tests/test_sim.py`` checks the agreement
+when numba is installed).  The kernels are compiled on first use and cached next to this
+file (numba's ``cache=True``); a new process loads them in about a second.
 """
 
 from __future__ import annotations
