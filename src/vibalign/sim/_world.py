@@ -28,12 +28,14 @@ from ._imaging import (
     combine_cell_moments,
     fourier_shift,
     log_compress,
+    log_constants,
     node_groups,
     nodes_needed,
     psf_transfer,
     splat_iq,
 )
-from ._scene import Tissue, make_needle, needle_reflectors, reflector_positions, shear_basis
+from ._kernels import kernels
+from ._scene import Tissue, make_needle, needle_reflectors, reflector_positions
 
 __all__ = ["SimWorld"]
 
@@ -43,12 +45,25 @@ _WALL_HALF_MM = 0.3  # half width of the needle-wall band used for calibration a
 _BG_BAND_MM = (2.5, 5.0)  # in-plane distance band of the CNR background
 
 
+_TWO_PI = 2.0 * math.pi
+
+
 def _carrier(phase: np.ndarray) -> np.ndarray:
     """``exp(-i phase)`` as complex64 (float64 phase for absolute depths, float32 for
-    displacements)."""
+    displacements).
+
+    A float64 phase (up to ~2000 rad for a depth) is first reduced to [-pi, pi] in
+    float64 and then evaluated in float32: numpy's float32 ``cos``/``sin`` are
+    vectorised, its float64 ones are not (10x slower measured); the result differs from
+    float64 evaluation by about 2e-7 (the float32 rounding of the reduced phase)."""
+    if phase.dtype == np.float64:
+        turns = np.rint(phase * (1.0 / _TWO_PI))
+        turns *= _TWO_PI
+        phase = np.subtract(phase, turns, dtype=np.float64).astype(np.float32)
     out = np.empty(phase.shape, np.complex64)
-    out.real = np.cos(phase)
-    out.imag = -np.sin(phase)
+    np.cos(phase, out=out.real)
+    np.sin(phase, out=out.imag)
+    np.negative(out.imag, out=out.imag)
     return out
 
 
@@ -124,9 +139,10 @@ class SimWorld:
         self._basis: tuple[tuple, dict] | None = None  # the last box's shear basis
         self._basis_tiles: set[tuple] = set()  # and its tiles
         self._tile_basis: OrderedDict[tuple, dict[str, np.ndarray]] = OrderedDict()
-        self._tiled_pools: dict[int, np.ndarray] = {}
+        self._tiled_pools: dict[int, tuple[float, np.ndarray]] = {}
         self._speckle_rms = 1.0
         self._needle_gain = 1.0
+        self._kernels = kernels()  # None: the numpy path
         self._calibrate()
         self.robot = SimProbeRobot(self)
         self.source = SimFrameSource(self)
@@ -279,31 +295,32 @@ class SimWorld:
         """
         im = self.imaging
         h, w = im.shape
-        hp, wp = self._padded
         mz, mx = self._mz, self._mx
         phis = np.asarray(phis, float)
-        grids = np.zeros((len(phis), hp, wp), np.complex64)
         with _one_blas_thread():
-            self._splat_all(
-                grids, rotation, position, phis, tissue, needle, phi_ref, exact, reference
+            grids = self._splat_all(
+                rotation, position, phis, tissue, needle, phi_ref, exact, reference
             )
-        spec = scipy.fft.fft2(grids, axes=(1, 2), workers=-1)
+        # in place: the grids and their spectra are not used again
+        spec = scipy.fft.fft2(grids, axes=(1, 2), workers=-1, overwrite_x=True)
         spec *= self._H[None]
-        iq = scipy.fft.ifft2(spec, axes=(1, 2), workers=-1).astype(np.complex64, copy=False)
+        iq = scipy.fft.ifft2(spec, axes=(1, 2), workers=-1, overwrite_x=True)
+        iq = iq.astype(np.complex64, copy=False)
         if padded:
             return iq
         return np.ascontiguousarray(iq[:, mz : mz + h, mx : mx + w])
 
-    def _splat_all(
-        self, grids, rotation, position, phis, tissue, needle, phi_ref, exact, reference
-    ):
-        if tissue:
-            if reference:
+    def _splat_all(self, rotation, position, phis, tissue, needle, phi_ref, exact, reference):
+        """The splat grids ``(K, Hp, Wp)`` of the tissue and the needle."""
+        if tissue and not reference:
+            grids = self._tissue_grids(rotation, position, phis, exact=exact)
+        else:
+            grids = np.zeros((len(phis), *self._padded), np.complex64)
+            if tissue:
                 self._tissue_reference(grids, rotation, position, phis, exact=exact)
-            else:
-                grids += self._tissue_grids(rotation, position, phis, exact=exact)
         if needle:
             self._needle_grids(grids, rotation, position, phis, phi_ref)
+        return grids
 
     def _slab_bounds(self) -> tuple[float, float, float, float]:
         """Lateral and depth limits (mm, probe frame) of the padded render grid."""
@@ -316,23 +333,16 @@ class SimWorld:
 
     _BASIS_FIELDS = ("xyz", "xyz32", "amp", "gain", "swing", "rho", "tang")
 
-    def _box_basis(self, key: tuple, tiles: list[tuple], groups=None) -> dict[str, np.ndarray]:
+    def _box_basis(self, key: tuple, tiles: list[tuple]) -> dict[str, np.ndarray]:
         """World-frame shear basis of the scatterers of some tiles.
 
         It does not depend on the pose: it is computed once per tile (for the tiles not
         seen before, in one batch) and the box's arrays are the tiles' concatenated in
         the order of :meth:`Tissue.in_box`, so a closed loop whose poses cross tile
         boundaries pays for the new tiles only.  The box of the last pose is kept.
-
-        ``groups=(k, phi_ref)`` orders the box by the nodes each scatterer needs at ``k``
-        angles up to ``phi_ref`` (:func:`node_groups`; it depends on the scatterer, not
-        on the pose), each group in box order, with the group bounds in
-        ``box["levels"]`` and ``box["level_starts"]``: a pose's selection from it comes
-        out in the order a per-pose sort gave, without sorting per pose.
         """
-        bkey = (key, groups)
         got = self._basis
-        if got is not None and got[0] == bkey:
+        if got is not None and got[0] == key:
             return got[1]
         cache = self._tile_basis
         missing = [t for t in tiles if t not in cache]
@@ -340,95 +350,100 @@ class SimWorld:
             self._add_tile_basis(missing)
         for t in tiles:
             cache.move_to_end(t)
-        if groups is None:
-            parts = {name: [cache[t][name] for t in tiles] for name in self._BASIS_FIELDS}
-        else:
-            levels, parts, sizes = self._grouped_parts(tiles, *groups)
         basis = {
-            name: np.concatenate(parts[name] or [self._empty_basis[name]])
+            name: np.concatenate([cache[t][name] for t in tiles] or [self._empty_basis[name]])
             for name in self._BASIS_FIELDS
         }
-        if groups is not None:
-            basis["levels"] = np.asarray(levels, np.int64)
-            basis["level_starts"] = np.cumsum([0, *sizes])
         while len(cache) > max(self.tissue.max_tiles, len(tiles)):
             cache.popitem(last=False)
-        self._basis = (bkey, basis)
+        self._basis = (key, basis)
         self._basis_tiles = set(tiles)
         return basis
 
-    def _grouped_parts(self, tiles: list[tuple], k: int, phi_ref: float):
-        """Each tile's arrays split by node group (computed once per tile and grouping),
-        listed group by group, tile by tile: the levels, the parts and each group's size."""
-        k2 = 2.0 * self.imaging.k0_per_mm
+    def _box_levels(self, box: dict, k: int, phi_ref: float) -> tuple[list[int], np.ndarray]:
+        """The node counts of the groups at ``k`` angles up to ``phi_ref`` and, per box
+        scatterer, the index of its group (int8; :func:`node_groups` of its phase swing,
+        which depends on the scatterer, not on the pose), kept with the box."""
         levels = sorted({n for n in _NODE_LEVELS if n < k} | {k})
-        gkey = (k, phi_ref)
-        cache = self._tile_basis
-        todo = [t for t in tiles if cache[t].get("_groups", (None,))[0] != gkey]
-        if todo:  # in one batch: sort by (tile, group), stably, then slice per tile
-            n_lev = len(levels)
-            sizes_t = [len(cache[t]["amp"]) for t in todo]
-            swing = np.concatenate([cache[t]["swing"] for t in todo])
-            need = node_groups(swing * (k2 * phi_ref), k, levels=_NODE_LEVELS)
-            level_of = np.searchsorted(np.asarray(levels), need)
-            owner = np.repeat(np.arange(len(todo)), sizes_t)
-            key = (owner * n_lev + level_of).astype(np.int32)
-            perm = np.argsort(key, kind="stable")
-            bounds = np.concatenate([[0], np.cumsum(np.bincount(key, minlength=len(todo) * n_lev))])
-            bounds = bounds.tolist()
-            fields = {
-                name: np.concatenate([cache[t][name] for t in todo])[perm]
-                for name in self._BASIS_FIELDS
-            }
-            for i, t in enumerate(todo):
-                cuts = bounds[i * n_lev : (i + 1) * n_lev + 1]
-                cache[t]["_groups"] = (
-                    gkey,
-                    {
-                        name: [v[cuts[j] : cuts[j + 1]] for j in range(n_lev)]
-                        for name, v in fields.items()
-                    },
-                )
-        parts = {
-            name: [cache[t]["_groups"][1][name][j] for j in range(len(levels)) for t in tiles]
-            for name in self._BASIS_FIELDS
-        }
-        sizes = [
-            sum(len(cache[t]["_groups"][1]["amp"][j]) for t in tiles) for j in range(len(levels))
+        gkey = ("_levels", k, phi_ref)
+        got = box.get(gkey)
+        if got is None:
+            k2 = 2.0 * self.imaging.k0_per_mm
+            need = node_groups(box["swing"] * (k2 * phi_ref), k, levels=_NODE_LEVELS)
+            got = box[gkey] = np.searchsorted(np.asarray(levels), need).astype(np.int8)
+        return levels, got
+
+    def _grouped(self, box: dict, idx: np.ndarray, k: int, phi_ref: float):
+        """The selected scatterers ``idx`` (box order) ordered by group, each group in box
+        order (a stable radix sort of an int8 key), and the groups ``(n, start, stop)``."""
+        levels, level_of = self._box_levels(box, k, phi_ref)
+        lev = level_of[idx]
+        perm = np.argsort(lev, kind="stable")
+        bounds = np.cumsum([0, *np.bincount(lev, minlength=len(levels)).tolist()]).tolist()
+        groups = [
+            (n, bounds[i], bounds[i + 1]) for i, n in enumerate(levels) if bounds[i + 1] > bounds[i]
         ]
-        return levels, parts, sizes
+        return perm, groups
 
     def _add_tile_basis(self, tiles: list[tuple]) -> None:
-        """Compute the shear basis of these tiles' scatterers in one batch."""
+        """Compute the shear basis of these tiles' scatterers in one batch.
+
+        The arithmetic of :func:`shear_basis`, one coordinate column at a time
+        (contiguous arrays: 3-4x fewer memory passes than on ``(N, 3)`` rows)."""
         sc = self.scene
+        ndl = self.needle
         parts = [self.tissue.tile(t) for t in tiles] or [np.zeros((0, 4), np.float32)]
         owner = np.repeat(np.arange(len(parts)), [len(p) for p in parts])
         pts = np.concatenate(parts)
-        live = pts[:, 3] != 0
-        pts, owner = pts[live], owner[live]
-        xyz = pts[:, :3].astype(np.float64)
-        gain, rho, tang = shear_basis(
-            xyz,
-            self.needle,
-            coupling=sc.coupling,
-            decay_power=sc.decay_power,
-            cutoff_mm=sc.cutoff_mm,
-            tip_decay_mm=sc.tip_decay_mm,
-        )
-        # no scatterers inside the steel shaft
-        s_ax = (xyz - self.needle.tip) @ self.needle.direction
-        out = ~((np.sum(rho**2, axis=1) < self.needle.radius**2) & (s_ax <= 0))
+        if self._kernels is not None:
+            m, *arrays = self._kernels.tile_basis(
+                pts, owner, ndl.tip, ndl.direction, ndl.radius, sc.coupling, sc.decay_power,
+                -1.0 if sc.cutoff_mm is None else sc.cutoff_mm, sc.tip_decay_mm,
+            )  # fmt: skip
+            names = ("xyz", "xyz32", "amp", "gain", "swing", "rho", "tang", "owner")
+            fields = {name: v[:m] for name, v in zip(names, arrays, strict=True)}
+            self._store_tile_basis(tiles, fields, fields.pop("owner"), len(parts))
+            return
+        tip = ndl.tip.tolist()
+        d = ndl.direction.tolist()
+        a = ndl.radius
+        rel = [pts[:, i].astype(np.float64) - tip[i] for i in range(3)]
+        s_ax = rel[0] * d[0] + rel[1] * d[1] + rel[2] * d[2]  # > 0 beyond the tip
+        rho = [rel[i] - s_ax * d[i] for i in range(3)]
+        r2 = rho[0] * rho[0] + rho[1] * rho[1] + rho[2] * rho[2]
+        radial = np.sqrt(r2)
+        r = np.maximum(radial, a)
+        gain = sc.coupling * (a / r) ** (sc.decay_power + 1.0)
+        if sc.cutoff_mm is not None:
+            gain = gain * np.exp(-(r - a) / sc.cutoff_mm)
+        gain = np.where(s_ax > 0, gain * np.exp(-np.maximum(s_ax, 0.0) / sc.tip_decay_mm), gain)
+        # tang = direction x rho, as numpy.cross forms it
+        tang = [
+            d[1] * rho[2] - d[2] * rho[1],
+            d[2] * rho[0] - d[0] * rho[2],
+            d[0] * rho[1] - d[1] * rho[0],
+        ]
+        # tissue only (no amplitude above the skin) and no scatterers inside the steel shaft
+        out = np.flatnonzero((pts[:, 3] != 0) & ~((r2 < a**2) & (s_ax <= 0)))
+        n = out.size
         fields = {
-            "xyz": xyz[out],
+            "xyz": pts[out, :3].astype(np.float64),
             "xyz32": np.ascontiguousarray(pts[out, :3]),
             "amp": pts[out, 3],
             "gain": gain[out].astype(np.float32),
             # the carrier-phase swing per radian of motor angle per unit k2 (|tang| = |rho|)
-            "swing": gain[out] * np.sqrt(np.sum(rho[out] ** 2, axis=1)),
-            "rho": rho[out].astype(np.float32),
-            "tang": tang[out].astype(np.float32),
+            "swing": gain[out] * radial[out],
+            "rho": np.empty((n, 3), np.float32),
+            "tang": np.empty((n, 3), np.float32),
         }
-        ends = np.cumsum(np.bincount(owner[out], minlength=len(parts))).tolist()
+        for i in range(3):
+            fields["rho"][:, i] = rho[i][out]
+            fields["tang"][:, i] = tang[i][out]
+        self._store_tile_basis(tiles, fields, owner[out], len(parts))
+
+    def _store_tile_basis(self, tiles, fields, owner, n_parts) -> None:
+        """Keep the batch's basis per tile (views of the batch's arrays)."""
+        ends = np.cumsum(np.bincount(owner, minlength=n_parts)).tolist()
         starts = [0, *ends[:-1]]
         for i, t in enumerate(tiles):
             a, b = starts[i], ends[i]
@@ -436,12 +451,9 @@ class SimWorld:
         if not tiles:
             self._empty_basis = fields
 
-    def _slab_candidates(self, rotation, position, *, groups=None) -> tuple[dict, np.ndarray]:
+    def _slab_candidates(self, rotation, position) -> tuple[dict, np.ndarray]:
         """The box's shear basis and the indices of its scatterers near the slab
-        (a coarse float32 cut on the elevation: most of the box is outside the slab).
-
-        ``groups=(k, phi_ref)`` gives the box sorted by the nodes each scatterer needs
-        (see :meth:`_box_basis`)."""
+        (a coarse float32 cut on the elevation: most of the box is outside the slab)."""
         ext = self.imaging.elevation_extent_mm
         x_lo, x_hi, zz_lo, zz_hi = self._slab_bounds()
         corners = np.array(
@@ -451,7 +463,7 @@ class SimWorld:
         y_axis = rotation[:, 1]
         _key, tiles = self.tissue.box_tiles(world_c.min(axis=0), world_c.max(axis=0))
         tiles = self._covering_tiles(self._slab_tiles(tiles, y_axis, position))
-        box = self._box_basis(tiles, list(tiles), groups)
+        box = self._box_basis(tiles, list(tiles))
         qy = box["xyz32"] @ y_axis.astype(np.float32) - np.float32(position @ y_axis)
         return box, np.flatnonzero(np.abs(qy) <= ext + 0.25)
 
@@ -476,8 +488,8 @@ class SimWorld:
         relative order in a larger set), so the images do not depend on which box held
         them."""
         got = self._basis
-        if got is not None and got[0][0] != tiles and self._basis_tiles.issuperset(tiles):
-            return got[0][0]
+        if got is not None and got[0] != tiles and self._basis_tiles.issuperset(tiles):
+            return got[0]
         return tiles
 
     def _slab_scatterers(self, rotation, position):
@@ -514,42 +526,43 @@ class SimWorld:
         k = len(phis)
         phi_ref = float(np.max(np.abs(phis))) if k else 0.0
         grouped = not (phi_ref == 0.0 or k <= 3)
-        box, sel = self._slab_candidates(
-            rotation, position, groups=(k, phi_ref) if grouped else None
-        )
+        box, sel = self._slab_candidates(rotation, position)
         # a pure translation (the translation axis of a closed loop) needs no rotation
         turned = not np.array_equal(rotation, np.eye(3))
+        if self._kernels is not None:
+            return self._tissue_points_compiled(
+                box, sel, rotation, position, turned, k, grouped, phi_ref
+            )
         q = box["xyz"][sel] - position
         if turned:
             q = q @ rotation
-        rows = q[:, 2] * (1.0 / dz) + (-self.imaging.depth_range_mm[0] / dz + self._mz)
+        qy, qz = q[:, 1], q[:, 2]
+        rows = qz * (1.0 / dz) + (-self.imaging.depth_range_mm[0] / dz + self._mz)
         cols = q[:, 0] * (1.0 / dx) + (0.5 * self.imaging.width_mm / dx - 0.5 + self._mx)
         # one pixel of room on every side for a displaced point's cell (all in the margin)
-        ok = (
-            (np.abs(q[:, 1]) <= ext + 0.2)
-            & (rows >= 1)
-            & (rows < hp - 2)
-            & (cols >= 1)
-            & (cols < wp - 2)
-        )
+        ok = np.abs(qy) <= ext + 0.2
+        ok &= rows >= 1
+        ok &= rows < hp - 2
+        ok &= cols >= 1
+        ok &= cols < wp - 2
         order = np.flatnonzero(ok)
-        idx = sel[order]
-        q, rows, cols = q[order], rows[order], cols[order]
-        if grouped:  # the box is sorted by group: each group is a run of idx
-            b = np.searchsorted(idx, box["level_starts"]).tolist()
-            levels = box["levels"].tolist()
-            groups = [(n, b[i], b[i + 1]) for i, n in enumerate(levels) if b[i + 1] > b[i]]
+        if grouped:
+            perm, groups = self._grouped(box, sel[order], k, phi_ref)
+            order = order[perm]
         else:
-            groups = [(k, 0, idx.size)] if idx.size else []
+            groups = [(k, 0, order.size)] if order.size else []
+        idx = sel[order]
+        # contiguous columns from here on (the lateral position is in ``cols``)
+        qy, qz, rows, cols = qy[order], qz[order], rows[order], cols[order]
         r0 = np.floor(rows)
         c0 = np.floor(cols)
         rot32 = rotation.astype(np.float32)
-        w0, wy = self._beam.with_slope(q[:, 1], q[:, 2])
-        base = box["amp"][idx] * _carrier(k2 * q[:, 2])
+        w0, wy = self._beam.with_slope(qy, qz)
+        base = box["amp"][idx] * _carrier(k2 * qz)
         return {
             "groups": groups,
-            "qy": q[:, 1].astype(np.float32),
-            "qz": q[:, 2].astype(np.float32),
+            "qy": qy.astype(np.float32),
+            "qz": qz.astype(np.float32),
             "gain": box["gain"][idx],
             # probe frame (a rotation keeps the cross product)
             "rho": np.ascontiguousarray((box["rho"][idx] @ rot32 if turned else box["rho"][idx]).T),
@@ -563,6 +576,41 @@ class SimWorld:
             "fr": (rows - r0).astype(np.float32),
             "fc": (cols - c0).astype(np.float32),
         }
+
+    def _tissue_points_compiled(self, box, sel, rotation, position, turned, k, grouped, phi_ref):
+        """:meth:`_tissue_points` by the compiled kernel (see :mod:`._kernels`)."""
+        im = self.imaging
+        dz, dx = self._px
+        hp, wp = self._padded
+        beam = self._beam
+        if grouped:
+            levels, level_of = self._box_levels(box, k, phi_ref)
+        else:
+            levels, level_of = [k], self._no_levels(box)
+        counts, *arrays = self._kernels.slab_setup(
+            box["xyz"], sel, np.asarray(position, np.float64), np.asarray(rotation, np.float64),
+            turned, im.elevation_extent_mm + 0.2, 1.0 / dz, -im.depth_range_mm[0] / dz + self._mz,
+            1.0 / dx, 0.5 * im.width_mm / dx - 0.5 + self._mx, hp, wp, beam.table,
+            float(beam.z[0]), float(beam._dz), float(beam._dy), beam.extent_mm,
+            box["amp"], box["gain"], box["rho"], box["tang"], 2.0 * im.k0_per_mm,
+            level_of, len(levels),
+        )  # fmt: skip
+        bounds = np.cumsum([0, *counts.tolist()]).tolist()
+        names = ("idx", "qy", "qz", "gain", "rho", "tang", "base", "b0", "b1", "cell", "fr", "fc")
+        pts = {name: v[..., : bounds[-1]] for name, v in zip(names, arrays, strict=True)}
+        del pts["idx"]
+        pts["groups"] = [
+            (n, bounds[i], bounds[i + 1]) for i, n in enumerate(levels) if bounds[i + 1] > bounds[i]
+        ]
+        return pts
+
+    @staticmethod
+    def _no_levels(box: dict) -> np.ndarray:
+        """One group for all the box's scatterers (kept with the box)."""
+        got = box.get("_no_levels")
+        if got is None:
+            got = box["_no_levels"] = np.zeros(box["amp"].shape, np.int8)
+        return got
 
     def _tissue_grids(self, rotation, position, phis: np.ndarray, *, exact: bool) -> np.ndarray:
         """Splat grids ``(K, Hp, Wp)`` of the tissue at angles ``phis``, each scatterer
@@ -595,8 +643,17 @@ class SimWorld:
         hp, wp = self._padded
         k = len(phis)
         n_pts = pts["gain"].shape[-1]
-        moments = np.zeros((4, k * hp * wp), np.complex64)
         large = self.scene.coupling * float(np.max(np.abs(phis), initial=0.0)) > 0.3
+        if self._kernels is not None and not exact:
+            dz, dx = self._px
+            grids = np.zeros((k, hp * wp), np.complex64)
+            self._kernels.splat_nodes(
+                grids, pts["cell"], pts["fr"], pts["fc"], pts["b0"], pts["b1"], pts["gain"],
+                pts["rho"], pts["tang"], phis.astype(np.float32), 2.0 * self.imaging.k0_per_mm,
+                np.float32(1.0 / dz), np.float32(1.0 / dx), wp, large,
+            )  # fmt: skip
+            return grids.reshape(k, hp, wp)
+        moments = np.zeros((4, k * hp * wp), np.complex64)
         moving = bool(np.any(phis != 0.0))
         phis32 = phis.astype(np.float32)[:, None]
         step = self._SPLAT_CHUNK
@@ -917,33 +974,39 @@ class SimWorld:
             rng = np.random.default_rng([self.seed, 0x9015E])
             h, w = self.imaging.shape
             shape = (self._POOL, h, w)
-            elec = (
-                rng.standard_normal(shape, dtype=np.float32)
-                + 1j * rng.standard_normal(shape, dtype=np.float32)
-            ).astype(np.complex64) / np.float32(math.sqrt(2.0))
+            # (re + 1j im) / sqrt(2), formed in complex64 (no complex128 temporaries)
+            elec = np.empty(shape, np.complex64)
+            elec.real = rng.standard_normal(shape, dtype=np.float32)
+            elec.imag = rng.standard_normal(shape, dtype=np.float32)
+            elec /= np.float32(math.sqrt(2.0))
             grab = rng.standard_normal(shape, dtype=np.float32)
             pools = self._pools = (elec, grab)
         return pools
 
-    def _noise_windows(self, pool: np.ndarray, n: int, rng: np.random.Generator):
+    def _noise_offsets(self, pool: np.ndarray, n: int, rng: np.random.Generator):
         """Where ``n`` noise frames come from: pool fields at random circular shifts.
 
         The fields are white, so a shifted field is uncorrelated, pixel by pixel, with the
-        unshifted one: each frame gets fresh noise at the cost of a copy.  Yields, per
-        frame, the shifted field as a view of the field tiled 2 x 2 (``np.roll`` without
-        the copy).
+        unshifted one: each frame gets fresh noise at the cost of a copy.  Returns, per
+        frame, the field and the corner of the shifted field in the field tiled 2 x 2
+        (``np.roll`` without the copy):
+        ``np.roll(f, (sy, sx))[r, c] = f[r - sy, c - sx] = tiled[h - sy + r, w - sx + c]``.
         """
         p, h, w = pool.shape
         pick = rng.integers(0, p, n)
         sy = rng.integers(0, h, n)
         sx = rng.integers(0, w, n)
-        tiled = self._tiled_pools.get(id(pool))
-        if tiled is None:
-            tiled = self._tiled_pools[id(pool)] = np.tile(pool, (1, 2, 2))
-        for i in range(n):
-            # np.roll(f, (sy, sx))[r, c] = f[r - sy, c - sx] = tiled[h - sy + r, w - sx + c]
-            r0, c0 = h - sy[i], w - sx[i]
-            yield tiled[pick[i], r0 : r0 + h, c0 : c0 + w]
+        return pick, h - sy, w - sx
+
+    def _scaled_tiled(self, pool: np.ndarray, scale: np.float32) -> np.ndarray:
+        """The pool times ``scale``, tiled 2 x 2 (kept per world: the scale is fixed once
+        the echo levels are calibrated)."""
+        got = self._tiled_pools.get(id(pool))
+        if got is None or got[0] != float(scale):
+            tiled = np.tile(pool, (1, 2, 2))
+            tiled *= scale
+            got = self._tiled_pools[id(pool)] = (float(scale), tiled)
+        return got[1]
 
     def _to_grey(self, iq: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """8-bit frames: electronic noise, log compression, frame-grabber noise, rounding.
@@ -952,26 +1015,40 @@ class SimWorld:
         element-wise operations in the same order as on the whole stack)."""
         im = self.imaging
         elec, grab = self._noise_pools()
-        n = iq.shape[0]
+        n, h, w = iq.shape
         sig = np.float32(self._speckle_rms * 10 ** (im.noise_db / 20.0))
         ref = self._speckle_rms * 10 ** (im.gain_db / 20.0)
-        # the electronic noise's shifts are drawn before the grabber's (the generators
-        # draw all their shifts at their first frame)
-        elec_fields = self._noise_windows(elec, n, rng)
-        noisy = np.empty(iq.shape[1:], np.complex64)
-        np.multiply(next(elec_fields), sig, out=noisy)
-        grab_fields = self._noise_windows(grab, n, rng) if im.grabber_noise else None
         gn = np.float32(im.grabber_noise)
-        tmp = np.empty(iq.shape[1:], np.float32)
+        # the electronic noise's shifts are drawn before the grabber's
+        e_pick, e_r, e_c = self._noise_offsets(elec, n, rng)
+        elec_t = self._scaled_tiled(elec, sig)
+        if im.grabber_noise:
+            g_pick, g_r, g_c = self._noise_offsets(grab, n, rng)
+            grab_t = self._scaled_tiled(grab, gn)
+        if self._kernels is not None:
+            if not im.grabber_noise:
+                g_pick = g_r = g_c = np.zeros(n, np.int64)
+                grab_t = np.zeros((1, 2 * h, 2 * w), np.float32)
+            out = np.empty(iq.shape, np.uint8)
+            power = np.empty((h, w), np.float32)
+            consts = log_constants(ref, im.dynamic_range_db)
+            for i in range(n):
+                self._kernels.noisy_power(power, iq[i], elec_t[e_pick[i]], e_r[i], e_c[i])
+                np.log(power, out=power)  # numpy's vectorised float32 log
+                self._kernels.grey_levels(
+                    out[i], power, grab_t[g_pick[i]], g_r[i], g_c[i], bool(im.grabber_noise),
+                    *consts,
+                )  # fmt: skip
+            return out
+        noisy = np.empty(iq.shape[1:], np.complex64)
         out = np.empty(iq.shape, np.uint8)
         for i in range(n):
-            if i:
-                np.multiply(next(elec_fields), sig, out=noisy)
-            noisy += iq[i]
+            r0, c0 = e_r[i], e_c[i]
+            np.add(elec_t[e_pick[i], r0 : r0 + h, c0 : c0 + w], iq[i], out=noisy)
             g = log_compress(noisy, reference=ref, dynamic_range_db=im.dynamic_range_db)
-            if grab_fields is not None:
-                np.multiply(next(grab_fields), gn, out=tmp)
-                g += tmp
+            if im.grabber_noise:
+                r0, c0 = g_r[i], g_c[i]
+                g += grab_t[g_pick[i], r0 : r0 + h, c0 : c0 + w]
             np.rint(g, out=g)
             np.clip(g, 0, 255, out=g)
             out[i] = g
