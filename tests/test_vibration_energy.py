@@ -296,7 +296,7 @@ def test_displacement_basis_hats_follow_the_measured_motion():
     from scipy.ndimage import gaussian_filter
 
     from vibalign.energy import correlation_length, displacement_basis
-    from vibalign.energy._motion import _fourier_shift
+    from vibalign.energy._motion import FRAMES_PER_KNOT, KNOT_FRACTION, _fourier_shift
 
     texture = gaussian_filter(np.random.default_rng(4).normal(size=(40, 48)), 1.5)
     x = 100.0 + 40.0 * np.repeat(texture[None], T, axis=0)
@@ -306,7 +306,8 @@ def test_displacement_basis_hats_follow_the_measured_motion():
     corr = correlation_length(x, (1.0, 0.0))
     assert 1.0 < corr < 4.0
     assert info["range_px"] == pytest.approx(3.0, rel=0.05)
-    assert basis.shape[0] == min(int(np.ceil(info["range_px"] / (0.4 * corr))) + 1, T // 8)
+    spacing = KNOT_FRACTION * corr
+    assert basis.shape[0] == min(int(np.ceil(info["range_px"] / spacing)) + 1, T // FRAMES_PER_KNOT)
     np.testing.assert_allclose(basis.sum(axis=0), 1.0)
     assert basis.min() >= 0.0
     assert abs(info["axis"][0]) > 0.99  # the motion is along the rows
@@ -346,10 +347,11 @@ def test_displacement_lockin_keeps_the_energy_under_a_heartbeat():
     plain = np.mean([e.energy for e in moving[None]])
     resolved = np.mean([e.energy for e in moving["displacement"]])
     assert plain < 0.8 * e0
-    # most of the loss comes back (measured over seeds 3-8: -1 % to -17 %, plain -52 % to
-    # -81 %; docs/energy.md)
-    assert resolved == pytest.approx(e0, rel=0.25)
-    assert e0 - resolved < 0.4 * (e0 - plain)
+    # most of the loss comes back (measured over seeds 3-8: -10 % to +7 %, on fresh seeds
+    # 11-16 -10 % to +6 %, plain -50 % to -87 %; docs/energy.md); seed 3 is one of the
+    # worst worlds (-7 %)
+    assert resolved == pytest.approx(e0, rel=0.12)
+    assert e0 - resolved < 0.2 * (e0 - plain)
     assert all(e.extra["motion_knots"] > 2 for e in moving["displacement"])
     with pytest.raises(InputError, match="motion='displacement'"):
         vibration_energy(moving[None][0].heatmap[None].repeat(60, 0), fs=FS, motion="displacement")
