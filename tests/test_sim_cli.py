@@ -117,3 +117,37 @@ def test_library_sweep_and_sequence_roundtrip(tmp_path):
     batch = simulate_sequence(offset_mm=0.0, frames=6, preset="small", seed=1)
     path = write_sequence(batch, tmp_path / "s.npz")
     np.testing.assert_array_equal(read_frames(path).frames, batch.frames)
+
+
+def test_sim_kernels_option_selects_the_kernels_and_rejects_bad_names(monkeypatch, tmp_path):
+    from vibalign.sim._kernels import ENV_VAR
+
+    monkeypatch.setenv(ENV_VAR, "numpy")  # recorded, so the test's own setting is undone
+    monkeypatch.delenv(ENV_VAR)
+    for command in (["sweep"], ["study", "--param", "kp=2"], ["benchmark", "paper"]):
+        res = runner.invoke(app, [*command, "--sim-kernels", "fortran"])
+        assert res.exit_code == 2, res.output
+        assert "--sim-kernels: use numpy, numba or auto" in res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1
+        assert ENV_VAR not in __import__("os").environ
+    args = ["sweep", "--from", "0", "--to", "0", "--step", "1", "--seeds", "1", "--frames", "30"]
+    res = runner.invoke(
+        app, [*args, "--preset", "small", "--out-dir", str(tmp_path), "--sim-kernels", "numpy"]
+    )
+    assert res.exit_code == 0, res.output
+    assert __import__("os").environ[ENV_VAR] == "numpy"
+
+
+def test_sim_kernels_numba_without_numba_names_the_extra(monkeypatch):
+    from vibalign.sim import _kernels
+
+    monkeypatch.delenv(_kernels.ENV_VAR, raising=False)
+
+    def numba_missing():
+        raise ImportError("No module named 'numba'")
+
+    monkeypatch.setattr(_kernels, "_compiled", numba_missing)
+    res = runner.invoke(app, ["sweep", "--sim-kernels", "numba"])
+    assert res.exit_code == 2, res.output
+    assert "vibalign[fast]" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    assert _kernels.ENV_VAR not in __import__("os").environ

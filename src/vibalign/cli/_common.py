@@ -4,16 +4,17 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import sys
 from collections.abc import Callable
 from typing import Annotated, Any, TypeVar
 
 import typer
 
-from .._errors import VibalignError
+from .._errors import InputError, VibalignError
 from .._json import json_safe
 
-__all__ = ["echo_json", "fail", "read_token", "user_errors", "warn"]
+__all__ = ["echo_json", "fail", "read_token", "use_sim_kernels", "user_errors", "warn"]
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -60,8 +61,6 @@ def echo_json(obj: Any) -> None:
 
 def read_token(path, env: str) -> str | None:
     """A shared token from a file (first line) or else the environment variable ``env``."""
-    import os
-
     from .._errors import ConfigError
 
     if path is not None:
@@ -100,3 +99,37 @@ NormaliseOption = Annotated[
         "--normalise-amplitude", help="--metric lockin: divide out the motor's measured amplitude."
     ),
 ]
+
+SimKernelsOption = Annotated[
+    str | None,
+    typer.Option(
+        "--sim-kernels",
+        help="Simulator kernels: numpy (the default), numba (compiled, vibalign[fast]) or auto; "
+        "for this run and the local workers it starts (remote Dask workers need "
+        "VIBALIGN_SIM_KERNELS set where they run).",
+    ),
+]
+
+
+def use_sim_kernels(mode: str | None) -> None:
+    """Select the simulator's kernels for this process and the worker processes it starts.
+
+    The choice travels as the ``VIBALIGN_SIM_KERNELS`` environment variable, which spawned
+    pool workers and a local Dask cluster inherit.  ``None`` leaves the environment as it is.
+    """
+    if mode is None:
+        return
+    from ..sim._kernels import ENV_VAR, kernels
+
+    if mode not in ("numpy", "numba", "auto"):
+        raise InputError(f"--sim-kernels: use numpy, numba or auto, got {mode!r}")
+    previous = os.environ.get(ENV_VAR)
+    os.environ[ENV_VAR] = mode
+    try:
+        kernels()  # fails here, with the install hint, when numba is asked for and missing
+    except VibalignError:
+        if previous is None:
+            del os.environ[ENV_VAR]
+        else:
+            os.environ[ENV_VAR] = previous
+        raise

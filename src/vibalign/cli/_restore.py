@@ -14,9 +14,11 @@ import typer
 from ._common import (
     MotionOption,
     NormaliseOption,
+    SimKernelsOption,
     echo_json,
     fail,
     progress_log,
+    use_sim_kernels,
     user_errors,
     warn,
 )
@@ -451,9 +453,12 @@ def register(app: typer.Typer) -> None:
             str,
             typer.Option("--metric", help="Energy measured: paper (default), tracked or lockin."),
         ] = "paper",
+        sim_kernels: SimKernelsOption = None,
     ) -> None:
         """The paper's protocol (1-3 mm, 2.5-12.5°, both signs) in simulation."""
         from ..control._benchmark import format_table, run_paper_benchmark
+
+        use_sim_kernels(sim_kernels)
 
         result = run_paper_benchmark(
             trials=trials,
@@ -499,9 +504,12 @@ def register(app: typer.Typer) -> None:
             str | None,
             typer.Option("--scheduler", help="Dask: 'local' or tcp://HOST:PORT (vibalign[dask])."),
         ] = None,
+        sim_kernels: SimKernelsOption = None,
     ) -> None:
         """Unknown combined offsets (|d| <= 3 mm, |theta| <= 12.5 deg) in simulation."""
         from ..control._benchmark import run_combined_benchmark
+
+        use_sim_kernels(sim_kernels)
 
         result = run_combined_benchmark(
             trials=trials,

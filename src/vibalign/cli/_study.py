@@ -10,7 +10,7 @@ from typing import Annotated
 import typer
 
 from .._errors import InputError
-from ._common import echo_json, progress_log, user_errors
+from ._common import SimKernelsOption, echo_json, progress_log, use_sim_kernels, user_errors
 
 __all__ = ["register", "study"]
 
@@ -47,6 +47,7 @@ def study(
     json_out: Annotated[
         bool, typer.Option("--json", help="Print one JSON object (settings and statistics).")
     ] = False,
+    sim_kernels: SimKernelsOption = None,
 ) -> None:
     """Final error and positions of the paper protocol for every combination of settings."""
     from ..control._study import format_study, parse_params, plot_study, run_study
@@ -60,6 +61,7 @@ def study(
         raise InputError(f"--trials must be at least 1, got {trials}")
     if workers < 1:
         raise InputError(f"--workers must be at least 1, got {workers}")
+    use_sim_kernels(sim_kernels)
     result = run_study(
         grid,
         trials=trials,
