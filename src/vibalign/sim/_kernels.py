@@ -69,6 +69,19 @@ def _compiled():
     jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 
     @jit
+    def probe_frame(xyz, s, position, rot, turned):
+        """Scatterer ``s`` in the probe frame: ``(xyz[s] - position) @ rot`` (or unturned)."""
+        dx_ = xyz[s, 0] - position[0]
+        dy_ = xyz[s, 1] - position[1]
+        dz_ = xyz[s, 2] - position[2]
+        if not turned:
+            return dx_, dy_, dz_
+        qx = dx_ * rot[0, 0] + dy_ * rot[1, 0] + dz_ * rot[2, 0]
+        qy = dx_ * rot[0, 1] + dy_ * rot[1, 1] + dz_ * rot[2, 1]
+        qz = dx_ * rot[0, 2] + dy_ * rot[1, 2] + dz_ * rot[2, 2]
+        return qx, qy, qz
+
+    @jit
     def slab_setup(
         xyz, sel, position, rot, turned, ext_cut, row_scale, row_off, col_scale, col_off,
         hp, wp, table, bz0, bdz, bdy, extent, amp, gain, rho, tang, k2, level_of, n_levels,
@@ -85,15 +98,7 @@ def _compiled():
         counts = np.zeros(n_levels, np.int64)
         for j in range(n):
             s = sel[j]
-            dx_ = xyz[s, 0] - position[0]
-            dy_ = xyz[s, 1] - position[1]
-            dz_ = xyz[s, 2] - position[2]
-            if turned:
-                qx = dx_ * rot[0, 0] + dy_ * rot[1, 0] + dz_ * rot[2, 0]
-                qy = dx_ * rot[0, 1] + dy_ * rot[1, 1] + dz_ * rot[2, 1]
-                qz = dx_ * rot[0, 2] + dy_ * rot[1, 2] + dz_ * rot[2, 2]
-            else:
-                qx, qy, qz = dx_, dy_, dz_
+            qx, qy, qz = probe_frame(xyz, s, position, rot, turned)
             rows = qz * row_scale + row_off
             cols = qx * col_scale + col_off
             if abs(qy) <= ext_cut and rows >= 1 and rows < hp - 2 and cols >= 1 and cols < wp - 2:
@@ -126,15 +131,7 @@ def _compiled():
             lv = level_of[s]
             m = start[lv]
             start[lv] += 1
-            dx_ = xyz[s, 0] - position[0]
-            dy_ = xyz[s, 1] - position[1]
-            dz_ = xyz[s, 2] - position[2]
-            if turned:
-                qx = dx_ * rot[0, 0] + dy_ * rot[1, 0] + dz_ * rot[2, 0]
-                qy = dx_ * rot[0, 1] + dy_ * rot[1, 1] + dz_ * rot[2, 1]
-                qz = dx_ * rot[0, 2] + dy_ * rot[1, 2] + dz_ * rot[2, 2]
-            else:
-                qx, qy, qz = dx_, dy_, dz_
+            qx, qy, qz = probe_frame(xyz, s, position, rot, turned)
             rows = qz * row_scale + row_off
             cols = qx * col_scale + col_off
             idx[m] = s
