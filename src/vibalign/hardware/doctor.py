@@ -33,6 +33,15 @@ EXTRAS: dict[str, tuple[str, list[tuple[str, str]]]] = {
         "OpenIGTLink (PLUS, 3D Slicer), PLUS sequence files",
         [("pyigtl", "pyigtl"), ("nrrd", "pynrrd")],
     ),
+    "web": (
+        "live dashboard of vibalign monitor --serve",
+        [("fastapi", "fastapi"), ("uvicorn", "uvicorn")],
+    ),
+    "dask": (
+        "benchmarks, sweeps and studies on Dask (--scheduler)",
+        [("distributed", "distributed")],
+    ),
+    "fast": ("compiled simulator kernels (--sim-kernels numba)", [("numba", "numba")]),
 }
 
 
