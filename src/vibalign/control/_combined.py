@@ -583,7 +583,7 @@ def fit_profile(
     *,
     width: float,
     width_prior_cv: float = 0.3,
-    profile_cv: float = 0.05,
+    profile_cv: float = 0.18,
     reach_mm: float = 10.0,
     reach_deg: float = 20.0,
     rotation_prior_sd: float | None = None,
@@ -601,7 +601,8 @@ def fit_profile(
     width_prior_cv : float
     profile_cv : float
         Relative standard deviation of one bin's energy (speckle of a few hundred
-        pixels, the landscape's bumps); the covariance is inflated by the reduced
+        pixels, the landscape's bumps; 0.18 measured in the simulator, the default of
+        ``RestoreConfig.profile_cv``); the covariance is inflated by the reduced
         chi-square when the residuals say more.
     reach_mm, reach_deg : float
         The centres are looked for within these distances of the start.
