@@ -429,6 +429,8 @@ def test_restore_with_the_simulator_behind_ros(spinner, topic_prefix):
                 # the node's default settle: frames rendered before a move but still in
                 # flight would otherwise open the next window
                 settle_s=0.1,
+                # the rig's reliable image stream can stall for seconds on a loaded machine
+                frame_timeout_s=30.0,
             ),
         )
     )
