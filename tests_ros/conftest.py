@@ -34,7 +34,7 @@ with warnings.catch_warnings():
         except ImportError:
             pass
 
-from rclpy.executors import MultiThreadedExecutor  # noqa: E402
+from vibalign.hardware.ros import create_executor  # noqa: E402
 
 
 def pytest_collection_modifyitems(config, items):
@@ -50,10 +50,10 @@ def ros_context():
 
 
 class Spinner:
-    """Spins nodes in a background multi-threaded executor."""
+    """Spins nodes in a background multi-threaded executor (the one ``vibalign ros`` uses)."""
 
     def __init__(self):
-        self.executor = MultiThreadedExecutor(num_threads=6)
+        self.executor = create_executor(num_threads=6)
         self.nodes = []
         self.thread = threading.Thread(target=self._spin, daemon=True)
         self._stop = threading.Event()

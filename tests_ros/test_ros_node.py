@@ -197,19 +197,25 @@ class SimRig:
         self.pose_pub.publish(pose_to_msg(pose, PoseStamped(), frame_id="base_link"))
 
     def _frames(self):
+        # A scanner driver: images stamped on the ROS clock when captured, paced at four
+        # times the simulated rate (the vibration's phase follows the frame count).
         k = 0
         mask = np.zeros((12, 12), bool)
         mask[:3] = True
+        period = 1.0 / (4.0 * self.fs)
+        next_t = time.monotonic()
         while not self._halt.is_set():
             t = k / self.fs
+            captured = self.node.get_clock().now().to_msg()
             a = 400.0 * math.exp(-0.5 * (self.misalignment / self.sigma_mm) ** 2)
             img = 1000.0 + 3.0 * self.rng.standard_normal((12, 12))
             img[mask] += a * math.sin(2 * math.pi * 2.0 * t)
             msg = _img(img.astype("<u2"), "mono16")
-            msg.header.stamp = stamp(t)
+            msg.header.stamp = captured
             self.img_pub.publish(msg)
             k += 1
-            time.sleep(0.004)
+            next_t += period
+            time.sleep(max(0.0, next_t - time.monotonic()))
 
     def start(self):
         self.thread.start()
@@ -253,6 +259,8 @@ def test_restore_service_converges_through_ros(spinner, topic_prefix):
     session = node.last_session
     assert session.status == "converged" and len(session) >= 3
     assert all(abs(a.command_sent) <= 2.0 + 1e-9 for a in session.acquisitions)
+    # every window judged its frames' stamps (frames queued during a move were skipped)
+    assert {a.frames.meta["stale_filter"] for a in session.acquisitions} == {"on"}
 
 
 def test_restore_without_robot_bridge_fails_cleanly(spinner, topic_prefix):
@@ -344,6 +352,7 @@ def test_connect_ros_devices_drive_restore(spinner, topic_prefix):
     assert abs(rig.misalignment) < 0.5
     lost = [a.frames.meta["frames_lost"] for a in session.acquisitions]
     assert all(x >= 0 for x in lost)
+    assert {a.frames.meta["stale_filter"] for a in session.acquisitions} == {"on"}
 
 
 def test_vibalign_ros_bad_parameter_is_one_line():
@@ -394,9 +403,10 @@ class SimWorldRig:
         try:
             while not self._halt.is_set():
                 with self.lock:
+                    captured = self.node.get_clock().now().to_msg()
                     batch = self.world.source.acquire(1)
                 msg = _img(batch.frames[0], "mono8")
-                msg.header.stamp = stamp(float(batch.timestamps[0]))
+                msg.header.stamp = captured  # a scanner driver stamps on the ROS clock
                 self.img_pub.publish(msg)
                 next_t += period
                 time.sleep(max(0.0, next_t - time.monotonic()))
@@ -426,11 +436,7 @@ def test_restore_with_the_simulator_behind_ros(spinner, topic_prefix):
                 fs=float(world.source.fs),
                 image_reliable=True,
                 window=30,
-                # the node's default settle: frames rendered before a move but still in
-                # flight would otherwise open the next window
                 settle_s=0.1,
-                # the rig's reliable image stream can stall for seconds on a loaded machine
-                frame_timeout_s=30.0,
             ),
         )
     )
@@ -445,8 +451,7 @@ def test_restore_with_the_simulator_behind_ros(spinner, topic_prefix):
     finally:
         rig.stop()
     assert resp.success, resp.message
-    # Through ROS the windows start wherever the streamed frames are, so the run is not
-    # repeatable: this uncalibrated 30-frame restoration on the small preset ended 0.1-1.6 mm
-    # off in repeated runs (2026-12-17).  What this test checks is the plumbing: the
-    # served restoration moved the probe most of the way back from 2.5 mm.
-    assert abs(world.truth()["offset_mm"]) < 1.75, world.truth()
+    # -0.112 mm in each of 3 runs once the executor stopped starving the rig's frame
+    # thread (before: 0.1-1.6 mm, windows holding frames from two poses)
+    assert abs(world.truth()["offset_mm"]) < 0.5, world.truth()
+    assert {a.frames.meta["stale_filter"] for a in node.last_session.acquisitions} == {"on"}

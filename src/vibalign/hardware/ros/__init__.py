@@ -14,7 +14,9 @@ from ._convert import (
     stamp_seconds,
 )
 from ._devices import ExternalVibrator, RosFrameSource, RosProbeRobot
-from ._node import PARAMETERS, connect_ros, create_node, main, require_rclpy
+from ._executor import create_executor
+from ._node import PARAMETERS, connect_ros, create_node, main
+from ._require import require_rclpy
 
 __all__ = [
     "ENCODINGS",
@@ -24,6 +26,7 @@ __all__ = [
     "RosProbeRobot",
     "array_to_image",
     "connect_ros",
+    "create_executor",
     "create_node",
     "image_to_array",
     "main",

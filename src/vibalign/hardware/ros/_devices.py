@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -186,13 +187,38 @@ class RosFrameSource(FrameSource):
     ``acquire(n)`` returns the next ``n`` frames that arrive after the call, with their
     header stamps; it raises :class:`~vibalign.FrameTimeoutError` when no frame arrives
     for ``timeout_s``.
+
+    With ``clock`` (a callable giving the current time in seconds on the clock the
+    scanner stamps its images with, e.g. the node's ROS clock) ``acquire`` also skips
+    *stale* frames: those stamped before the call.  A frame captured before the probe
+    reached its pose but still queued in DDS or the executor would otherwise open the
+    window after a move, and the energy would mix two poses.  The count is reported as
+    ``meta["frames_stale"]``.  When the stamps are on another clock (more than
+    ``max_clock_skew_s`` ahead of ``clock`` or ``max_stale_s`` behind it, or unset),
+    staleness cannot be judged: the filter turns itself off for that window, and
+    ``meta["stale_filter"]`` says ``"off"`` (``"on"`` when it judged, ``"none"`` without a
+    clock).
     """
 
-    def __init__(self, *, fs: float, timeout_s: float = 5.0) -> None:
+    def __init__(
+        self,
+        *,
+        fs: float,
+        timeout_s: float = 5.0,
+        clock: Callable[[], float] | None = None,
+        max_clock_skew_s: float = 1.0,
+        max_stale_s: float = 30.0,
+    ) -> None:
         if not (math.isfinite(fs) and fs > 0):
             raise ConfigError(f"fs must be the positive frame rate in Hz, got {fs}")
+        for name, value in (("max_clock_skew_s", max_clock_skew_s), ("max_stale_s", max_stale_s)):
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"{name} must be a non-negative number of seconds, got {value}")
         self._fs = float(fs)
         self.timeout_s = float(timeout_s)
+        self.clock = clock
+        self.max_clock_skew_s = float(max_clock_skew_s)
+        self.max_stale_s = float(max_stale_s)
         self._cond = threading.Condition()
         self._collect: list[tuple[np.ndarray, float]] | None = None
         self._shape: tuple[int, int] | None = None
@@ -233,14 +259,30 @@ class RosFrameSource(FrameSource):
 
     def acquire(self, n_frames: int) -> FrameBatch:
         n = int(n_frames)
+        since = self.clock() if self.clock is not None else None
+        stale, filter_state = 0, "on"
         with self._cond:
             self._collect = got = []
             try:
-                while len(got) < n:
+                while True:
+                    # Stale frames can only come first (queued before the call): drop
+                    # them until the first fresh one, then take frames as they come.
+                    while since is not None and got:
+                        stamp = got[0][1]
+                        if not (since - self.max_stale_s <= stamp <= since + self.max_clock_skew_s):
+                            filter_state, since = "off", None  # another clock
+                        elif stamp < since:
+                            del got[0]
+                            stale += 1
+                        else:
+                            filter_state, since = "on", None
+                    if len(got) >= n:
+                        break
                     have = len(got)
                     if not self._cond.wait_for(lambda h=have: len(got) > h, self.timeout_s):
                         raise FrameTimeoutError(
-                            f"no image for {self.timeout_s:g} s ({have}/{n} frames of the window)"
+                            f"no image for {self.timeout_s:g} s ({have}/{n} frames of the "
+                            f"window; {stale} stale frames skipped)"
                         )
             finally:
                 self._collect = None
@@ -256,6 +298,8 @@ class RosFrameSource(FrameSource):
             "source": "ros",
             "max_gap_s": float(gaps.max()) if n > 1 else 0.0,
             "frames_lost": lost,
+            "frames_stale": stale,
+            "stale_filter": "none" if self.clock is None else filter_state,
         }
         return FrameBatch(frames=frames, fs=self._fs, timestamps=stamps, meta=meta)
 

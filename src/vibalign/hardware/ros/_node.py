@@ -22,10 +22,11 @@ import math
 import threading
 from typing import Any
 
-from ..._errors import ConfigError, DeviceError
+from ..._errors import ConfigError
 from ..._safety import SafetyLimits
+from ._require import require_rclpy
 
-__all__ = ["PARAMETERS", "connect_ros", "create_node", "main", "require_rclpy"]
+__all__ = ["PARAMETERS", "connect_ros", "create_node", "main"]
 
 #: Parameters and their defaults (ROS parameter types follow the Python types).
 PARAMETERS: dict[str, Any] = {
@@ -51,21 +52,10 @@ PARAMETERS: dict[str, Any] = {
     "pose_tolerance_deg": 0.5,
     "frame_timeout_s": 5.0,
     "settle_s": 0.1,
+    "drop_stale_frames": True,
     "vibrator": "external",
     "image_reliable": False,
 }
-
-
-def require_rclpy():
-    """Import rclpy or raise a one-line install hint."""
-    try:
-        import rclpy
-    except ImportError as exc:
-        raise DeviceError(
-            'the ROS 2 node needs rclpy: pip install "vibalign[ros]" in a separate '
-            "environment (see docs/hardware.md), or source a ROS 2 installation"
-        ) from exc
-    return rclpy
 
 
 def _vibrator_from(spec: str):
@@ -90,7 +80,7 @@ def create_node(
     """Create the vibalign node (rclpy must be initialised); spin it with a
     ``MultiThreadedExecutor`` so that the restoration service can wait on the topics."""
     require_rclpy()
-    from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+    from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
     from rclpy.node import Node
     from rclpy.parameter import Parameter
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -125,11 +115,21 @@ def create_node(
             # fail at start-up, not at the first frame, on a band the window cannot resolve
             StreamingEnergy((1, 1), fs=self.fs, window=self.window, band=self.band)
             self.config = self._config()
-            self.sensor_group = ReentrantCallbackGroup()
+            # One group each: images run one at a time, in the order they arrived (a
+            # reentrant group lets two callbacks feed a window out of order), while the
+            # restoration, blocked in its service callback, still hears reached poses.
+            self.image_group = MutuallyExclusiveCallbackGroup()
+            self.pose_group = MutuallyExclusiveCallbackGroup()
             self.energy: StreamingEnergy | None = None
             self._energy_lock = threading.Lock()
             self.frames_in = 0
-            self.source = RosFrameSource(fs=self.fs, timeout_s=float(p["frame_timeout_s"]))
+            # windows skip images stamped before they were asked for (queued during a
+            # move); judged on this node's clock, which a scanner driver stamps with
+            self.source = RosFrameSource(
+                fs=self.fs,
+                timeout_s=float(p["frame_timeout_s"]),
+                clock=self._now_s if p["drop_stale_frames"] else None,
+            )
             self.robot = RosProbeRobot(
                 self,
                 target_topic=p["target_topic"],
@@ -140,7 +140,7 @@ def create_node(
                 move_timeout_s=float(p["move_timeout_s"]),
                 pose_tolerance_mm=float(p["pose_tolerance_mm"]),
                 pose_tolerance_deg=float(p["pose_tolerance_deg"]),
-                callback_group=self.sensor_group,
+                callback_group=self.pose_group,
             )
             self.vibrator = vibrator if vibrator is not None else _vibrator_from(p["vibrator"])
             self.heat_pub = self.create_publisher(Image, p["heatmap_topic"], 10)
@@ -159,7 +159,7 @@ def create_node(
                 p["image_topic"],
                 self._on_image,
                 image_qos,
-                callback_group=self.sensor_group,
+                callback_group=self.image_group,
             )
             self.create_service(
                 Trigger,
@@ -173,6 +173,9 @@ def create_node(
                 f"band {self.band} Hz, window {self.window} frames at {self.fs:g} Hz; "
                 f"restore on {p['restore_service']}"
             )
+
+        def _now_s(self) -> float:
+            return self.get_clock().now().nanoseconds * 1e-9
 
         def _config(self) -> RestoreConfig:
             p = self.params
@@ -266,13 +269,15 @@ def _metric(heat, roi) -> float:
 def main(args: list[str] | None = None) -> None:
     """Run the node until Ctrl-C (``vibalign ros [--ros-args ...]``)."""
     rclpy = require_rclpy()
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
+
+    from ._executor import create_executor
 
     rclpy.init(args=args)
     node = None
     try:
         node = create_node()
-        executor = MultiThreadedExecutor(num_threads=4)
+        executor = create_executor(num_threads=4)
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -293,12 +298,12 @@ def connect_ros(*, parameter_overrides: dict[str, Any] | None = None, vibrator=N
     the first reached pose).
     """
     rclpy = require_rclpy()
-    from rclpy.executors import MultiThreadedExecutor
+    from ._executor import create_executor
 
     if not rclpy.ok():
         rclpy.init(args=args)
     node = create_node(parameter_overrides=parameter_overrides, vibrator=vibrator)
-    executor = MultiThreadedExecutor(num_threads=4)
+    executor = create_executor(num_threads=4)
     executor.add_node(node)
     threading.Thread(target=executor.spin, name="vibalign-ros", daemon=True).start()
     node.robot.connect()
