@@ -109,6 +109,25 @@ def test_unreachable_scheduler_is_one_device_error(monkeypatch):
         list(map_tasks(abs, [1, -2], scheduler="tcp://127.0.0.1:9"))
 
 
+def _threads_seen(_):
+    import scipy.fft
+
+    from vibalign.energy._core import fft_workers
+
+    return fft_workers(), scipy.fft.get_workers()
+
+
+def test_tasks_run_with_one_fft_worker_and_the_simulator_alone_with_all():
+    from vibalign.energy._core import fft_workers
+
+    assert fft_workers() == -1  # a lone simulation uses every core for its FFTs
+    # in this process and in a pool, a task's FFTs run on one thread (the tasks take
+    # the cores); an explicit workers=-1 would override scipy.fft.set_workers(1)
+    assert list(map_tasks(_threads_seen, [0, 1], workers=1)) == [(1, 1), (1, 1)]
+    assert list(map_tasks(_threads_seen, [0, 1], workers=2)) == [(1, 1), (1, 1)]
+    assert fft_workers() == -1
+
+
 def test_pool_keeps_order():
     assert list(map_tasks(abs, [3, -1, -7], workers=2)) == [3, 1, 7]
 

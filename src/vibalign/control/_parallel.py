@@ -57,11 +57,12 @@ def run_quietly(fn: Callable[..., Any], *args: Any) -> Any:
     """
     import gc
 
-    import scipy.fft
     from threadpoolctl import threadpool_limits
 
+    from ..energy._core import one_fft_worker
+
     try:
-        with threadpool_limits(limits=1, user_api="blas"), scipy.fft.set_workers(1):
+        with threadpool_limits(limits=1, user_api="blas"), one_fft_worker():
             return fn(*args)
     finally:
         gc.collect()

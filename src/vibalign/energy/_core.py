@@ -14,6 +14,7 @@ one matrix product ``(2K, T) @ (T, H*W)`` (cosine and sine rows), in float64.
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import math
 from collections.abc import Sequence
 
@@ -244,6 +245,32 @@ def dft_matrix(bins: np.ndarray, t: int, *, dtype=np.float64) -> np.ndarray:
 
 
 _BLAS_CONTROLLER = None
+
+# FFT worker threads for the simulator's batched transforms: all cores in a single
+# process, one inside a parallel task (:func:`one_fft_worker`), where the tasks already
+# take every core.  An explicit ``workers=-1`` overrides ``scipy.fft.set_workers``, so the
+# simulator asks here instead.
+_FFT_WORKERS: contextvars.ContextVar[int] = contextvars.ContextVar(
+    "vibalign_fft_workers", default=-1
+)
+
+
+def fft_workers() -> int:
+    """The ``workers`` argument for the simulator's ``scipy.fft`` calls (see above)."""
+    return _FFT_WORKERS.get()
+
+
+@contextlib.contextmanager
+def one_fft_worker():
+    """Within this context :func:`fft_workers` is 1 (and ``scipy.fft``'s default too)."""
+    import scipy.fft
+
+    token = _FFT_WORKERS.set(1)
+    try:
+        with scipy.fft.set_workers(1):
+            yield
+    finally:
+        _FFT_WORKERS.reset(token)
 
 
 def _one_blas_thread():

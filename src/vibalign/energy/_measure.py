@@ -17,7 +17,7 @@ import numpy as np
 
 from .._errors import InputError
 from .._types import FrameBatch
-from ._core import bandpass_energy, energy_metric, validate_band
+from ._core import _project, bandpass_energy, energy_metric, validate_band
 from ._vibration import AMPLITUDE_EXPONENT, METHODS, MOTIONS, vibration_energy
 
 __all__ = ["MeasureSettings", "Measurement", "measure", "measure_heatmap", "noise_floor"]
@@ -296,13 +296,16 @@ def noise_floor(frames, *, fs: float, band=(1.5, 2.5), noise_band=(3.0, 6.0), ro
     if roi is not None:
         c, r, w, h = roi
         x = x[:, r : r + h, c : c + w]
-    x = x[:, ::2, ::2].astype(np.float64)  # a quarter of the pixels is plenty for a floor
+    x = x[:, ::2, ::2]  # a quarter of the pixels is plenty for a floor
     t = x.shape[0]
     freqs = np.fft.rfftfreq(t, d=1.0 / fs)
     n_in = int(np.count_nonzero((freqs > band[0]) & (freqs < band[1])))
-    keep = (freqs > noise_band[0]) & (freqs < min(noise_band[1], 0.999 * fs / 2))
-    if not keep.any() or n_in == 0:
+    keep = np.flatnonzero((freqs > noise_band[0]) & (freqs < min(noise_band[1], 0.999 * fs / 2)))
+    if keep.size == 0 or n_in == 0:
         return math.nan
-    spec = np.fft.rfft(x, axis=0)[keep]
-    per_bin = (2.0 / t) * np.mean(spec.real**2 + spec.imag**2, axis=(1, 2))
+    # the few off-band DFT bins as one matrix product (a full FFT computes every bin)
+    ang = (2.0 * np.pi / t) * np.outer(keep, np.arange(t))
+    proj = _project(x.reshape(t, -1), np.vstack([np.cos(ang), np.sin(ang)]))
+    m = keep.size
+    per_bin = (2.0 / t) * np.mean(proj[:m] ** 2 + proj[m:] ** 2, axis=1)
     return float(np.median(per_bin) * n_in)

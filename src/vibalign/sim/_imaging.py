@@ -8,6 +8,8 @@ import math
 import numpy as np
 import scipy.fft
 
+from ..energy._core import fft_workers
+
 __all__ = [
     "add_cell_moments",
     "barycentric_weights",
@@ -235,9 +237,9 @@ def fourier_shift(iq: np.ndarray, shifts_px: np.ndarray, k0_dz: float) -> np.nda
     fx = np.fft.fftfreq(w)[None, None, :]
     sz = shifts_px[:, 0][:, None, None]
     sx = shifts_px[:, 1][:, None, None]
-    spec = scipy.fft.fft2(iq, axes=(1, 2), workers=-1)
+    spec = scipy.fft.fft2(iq, axes=(1, 2), workers=fft_workers())
     ramp = np.exp(-2j * np.pi * (fz * sz + fx * sx)).astype(np.complex64)
-    out = scipy.fft.ifft2(spec * ramp, axes=(1, 2), workers=-1)
+    out = scipy.fft.ifft2(spec * ramp, axes=(1, 2), workers=fft_workers())
     carrier = np.exp(-1j * k0_dz * shifts_px[:, 0]).astype(np.complex64)
     return (out * carrier[:, None, None]).astype(np.complex64)
 

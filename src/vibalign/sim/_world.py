@@ -11,7 +11,7 @@ import scipy.fft
 
 from .._errors import ConfigError, InputError
 from .._types import FrameBatch, Pose
-from ..energy._core import _one_blas_thread
+from ..energy._core import _one_blas_thread, fft_workers
 from ._beam import ElevationBeam
 from ._config import (
     PRESETS,
@@ -302,9 +302,9 @@ class SimWorld:
                 rotation, position, phis, tissue, needle, phi_ref, exact, reference
             )
         # in place: the grids and their spectra are not used again
-        spec = scipy.fft.fft2(grids, axes=(1, 2), workers=-1, overwrite_x=True)
+        spec = scipy.fft.fft2(grids, axes=(1, 2), workers=fft_workers(), overwrite_x=True)
         spec *= self._H[None]
-        iq = scipy.fft.ifft2(spec, axes=(1, 2), workers=-1, overwrite_x=True)
+        iq = scipy.fft.ifft2(spec, axes=(1, 2), workers=fft_workers(), overwrite_x=True)
         iq = iq.astype(np.complex64, copy=False)
         if padded:
             return iq
