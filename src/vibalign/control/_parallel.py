@@ -53,7 +53,9 @@ def run_quietly(fn: Callable[..., Any], *args: Any) -> Any:
     A full garbage collection follows each task: a simulated world and its devices
     refer to each other, so a finished task's world (some 100-300 MB of scatterer
     tables) waits for the cyclic collector, and a long-lived worker otherwise holds
-    several of them (measured: 3.4 GB per worker after 100 restorations).
+    several of them (measured: 3.4 GB per worker after 100 restorations).  What was
+    alive before the task is frozen for that collection (``gc.freeze``), so it scans the
+    task's own objects only: 56 ms a task otherwise, most of it the modules' objects.
     """
     import gc
 
@@ -61,11 +63,13 @@ def run_quietly(fn: Callable[..., Any], *args: Any) -> Any:
 
     from ..energy._core import one_fft_worker
 
+    gc.freeze()
     try:
         with threadpool_limits(limits=1, user_api="blas"), one_fft_worker():
             return fn(*args)
     finally:
         gc.collect()
+        gc.unfreeze()
 
 
 def map_tasks(

@@ -126,14 +126,18 @@ class Tissue:
             return got
         s = self.scene
         t = s.tile_mm
+        # tiles start at the skin (iz >= 0: the seed sequence takes no negative entry)
         rng = np.random.default_rng([self.seed, 0x7155, key[0] + 2**20, key[1] + 2**20, key[2]])
         n = rng.poisson(s.scatterer_density_per_mm3 * t**3)
-        xyz = (rng.random((n, 3)) + np.asarray(key)) * t
+        xyz = rng.random((n, 3))
+        xyz += key
+        xyz *= t
         amp = rng.standard_normal(n)
         out = np.empty((n, 4), np.float32)
         out[:, :3] = xyz
-        out[:, 3] = amp * self._gain(xyz)
-        out[xyz[:, 2] < 0.0, 3] = 0.0  # no tissue above the skin
+        if s.n_inclusions or s.layers:
+            amp *= self._gain(xyz)
+        out[:, 3] = amp
         self._tiles[key] = out
         while len(self._tiles) > self.max_tiles:
             self._tiles.popitem(last=False)
