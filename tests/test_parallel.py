@@ -128,6 +128,34 @@ def test_tasks_run_with_one_fft_worker_and_the_simulator_alone_with_all():
     assert fft_workers() == -1
 
 
+def _pid(_):
+    import os
+
+    return os.getpid()
+
+
+def test_a_task_pool_keeps_its_workers_across_maps():
+    from vibalign.control._parallel import task_pool
+
+    with task_pool(workers=2) as pool:
+        first = list(map_tasks(_pid, range(6), pool=pool))
+        again = list(pool.map(_pid, range(6)))
+        assert list(map_tasks(abs, [3, -1, -7], pool=pool)) == [3, 1, 7]
+    assert len(set(first) | set(again)) <= 2  # two workers, started once
+    assert os_pid() not in set(first)
+    with task_pool(workers=1) as here:
+        assert list(here.map(_pid, range(2))) == [os_pid()] * 2
+    with pytest.raises(InputError, match="workers"):
+        with task_pool(workers=0):
+            pass
+
+
+def os_pid():
+    import os
+
+    return os.getpid()
+
+
 def test_pool_keeps_order():
     assert list(map_tasks(abs, [3, -1, -7], workers=2)) == [3, 1, 7]
 

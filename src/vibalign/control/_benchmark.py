@@ -20,7 +20,7 @@ from .._errors import InputError
 from .._json import json_safe
 from .._types import Axis
 from ._config import RestoreConfig
-from ._parallel import check_scheduler, map_tasks
+from ._parallel import TaskPool, check_scheduler, map_tasks, task_pool
 from ._results import TrialResult
 
 __all__ = [
@@ -125,6 +125,7 @@ def reference_configs(
     workers: int = 1,
     scheduler: str | None = None,
     metric: str = "paper",
+    pool: TaskPool | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Calibrate each axis once on a reference world (its own tissue seed).
 
@@ -133,8 +134,9 @@ def reference_configs(
     insertion whose peak energy is unknown).  The reference needle has the default
     angle and depth and, for ``geometry="inplane"``, enters 5 mm beyond the array.
     The axes are independent tasks: ``workers``/``scheduler`` run them side by side
-    (see :func:`map_tasks`), with the same result.  ``metric`` is the energy every window
-    is measured with (``RestoreConfig.metric``).
+    (see :func:`map_tasks`; or ``pool``, workers kept for the trials that follow), with
+    the same result.  ``metric`` is the energy every window is measured with
+    (``RestoreConfig.metric``).
     """
     _check_geometry(geometry)
     todo = [axis.value for axis in Axis if axis.value in axes]
@@ -149,6 +151,7 @@ def reference_configs(
         [metric] * n,
         workers=max(1, min(workers, n)),
         scheduler=scheduler,
+        pool=pool,
     )
     return dict(zip(todo, done, strict=True))
 
@@ -325,25 +328,26 @@ def run_paper_benchmark(
     scheduler = check_scheduler(scheduler)
     t0 = time.perf_counter()
     axes = tuple(Axis(a).value for a in axes)
-    configs = reference_configs(
-        preset=preset,
-        strategy=strategy,
-        axes=axes,
-        geometry=geometry,
-        workers=workers,
-        scheduler=scheduler,
-        metric=metric,
-    )
     specs = trial_specs(trials, seed=seed, preset=preset, axes=axes, geometry=geometry)
-    if log:
-        where = f"Dask {scheduler}" if scheduler else f"{workers} worker(s)"
-        log(f"benchmark paper: {len(specs)} restorations on {where}")
     results: list[dict[str, Any]] = []
-    cfgs = [configs[s["axis"]]["config"] for s in specs]
-    for r in map_tasks(run_trial, specs, cfgs, workers=workers, scheduler=scheduler):
-        results.append(r)
-        if log and len(results) % 10 == 0:
-            log(f"  {len(results)}/{len(specs)} done")
+    # one set of workers for the reference calibrations and the trials (one start-up)
+    with task_pool(workers=workers, scheduler=scheduler) as pool:
+        configs = reference_configs(
+            preset=preset,
+            strategy=strategy,
+            axes=axes,
+            geometry=geometry,
+            metric=metric,
+            pool=pool,
+        )
+        if log:
+            where = f"Dask {scheduler}" if scheduler else f"{workers} worker(s)"
+            log(f"benchmark paper: {len(specs)} restorations on {where}")
+        cfgs = [configs[s["axis"]]["config"] for s in specs]
+        for r in map_tasks(run_trial, specs, cfgs, pool=pool):
+            results.append(r)
+            if log and len(results) % 10 == 0:
+                log(f"  {len(results)}/{len(specs)} done")
     result = {
         **summarize(results, trials),
         "strategy": strategy,

@@ -15,13 +15,14 @@ worker by the scheduler; a task that raises is retried ``retries`` times.
 
 from __future__ import annotations
 
+import contextlib
 import re
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 from .._errors import DeviceError, InputError
 
-__all__ = ["check_scheduler", "map_tasks", "run_quietly"]
+__all__ = ["TaskPool", "check_scheduler", "map_tasks", "run_quietly", "task_pool"]
 
 _TCP = re.compile(r"^tcp://[^\s:/]+:\d{1,5}$")
 #: Seconds to wait for a remote scheduler to answer.
@@ -72,12 +73,87 @@ def run_quietly(fn: Callable[..., Any], *args: Any) -> Any:
         gc.unfreeze()
 
 
+class TaskPool:
+    """Workers kept for several :func:`map_tasks` calls, so that they start once.
+
+    Made by :func:`task_pool`; ``map(fn, *iterables)`` is :func:`map_tasks` on these
+    workers.  A benchmark's reference calibrations and its trials share one pool: each
+    new worker process pays its imports, the compiled kernels and the beam table again
+    (about 2 s).
+    """
+
+    def __init__(self, *, workers: int, scheduler: str | None, retries: int, executor, client):
+        self.workers, self.scheduler, self.retries = workers, scheduler, retries
+        self._executor, self._client = executor, client
+
+    def map(self, fn: Callable[..., Any], *iterables: Iterable[Any]) -> Iterator[Any]:
+        args = list(zip(*iterables, strict=True))
+        if not args:
+            return
+        if self._client is not None:
+            futures = self._client.map(
+                run_quietly, [fn] * len(args), *zip(*args, strict=True), pure=False,
+                retries=self.retries,
+            )  # fmt: skip
+            for fut in futures:
+                yield fut.result()
+        elif self._executor is None or len(args) <= 1:
+            for a in args:
+                yield run_quietly(fn, *a)
+        else:
+            yield from self._executor.map(
+                run_quietly, [fn] * len(args), *zip(*args, strict=True), chunksize=1
+            )
+
+
+@contextlib.contextmanager
+def task_pool(*, workers: int = 1, scheduler: str | None = None, retries: int = 2):
+    """A :class:`TaskPool`: this process (``workers=1``), a spawn-started process pool,
+    or a Dask client (``scheduler``, see the module notes); closed on exit.
+
+    Parameters
+    ----------
+    workers : int
+        Processes: 1 runs in this process (no scheduler), more use a process pool, or
+        the size of a ``"local"`` Dask cluster.
+    scheduler : None, "local" or "tcp://HOST:PORT"
+        Run on Dask instead of the process pool.
+    retries : int
+        Dask only: how often a task that raised is run again.
+    """
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise InputError(f"workers: need a whole number >= 1, got {workers!r}")
+    scheduler = check_scheduler(scheduler)
+    if scheduler is not None:
+        client, cluster = _dask_client(workers, scheduler)
+        try:
+            yield TaskPool(
+                workers=workers, scheduler=scheduler, retries=retries, executor=None, client=client
+            )
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    elif workers == 1:
+        yield TaskPool(workers=1, scheduler=None, retries=retries, executor=None, client=None)
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as executor:
+            yield TaskPool(
+                workers=workers, scheduler=None, retries=retries, executor=executor, client=None
+            )
+
+
 def map_tasks(
     fn: Callable[..., Any],
     *iterables: Iterable[Any],
     workers: int = 1,
     scheduler: str | None = None,
     retries: int = 2,
+    pool: TaskPool | None = None,
 ) -> Iterator[Any]:
     """``fn`` over the zipped ``iterables``, results in input order (like ``map``).
 
@@ -94,35 +170,34 @@ def map_tasks(
         Run on Dask instead of the process pool (see the module notes).
     retries : int
         Dask only: how often a task that raised is run again.
+    pool : TaskPool, optional
+        Workers from :func:`task_pool` to run on (``workers``, ``scheduler`` and
+        ``retries`` are then the pool's); without one, a pool lives for this call.
 
     Yields
     ------
     result
         ``fn(*args)`` for each set of arguments, in order.
     """
+    if pool is not None:
+        yield from pool.map(fn, *iterables)
+        return
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise InputError(f"workers: need a whole number >= 1, got {workers!r}")
     scheduler = check_scheduler(scheduler)
     args = list(zip(*iterables, strict=True))
     if not args:
         return
-    if scheduler is not None:
-        yield from _map_dask(fn, args, workers=workers, scheduler=scheduler, retries=retries)
-    elif workers == 1 or len(args) <= 1:
+    if scheduler is None and (workers == 1 or len(args) <= 1):
         for a in args:
             yield run_quietly(fn, *a)
-    else:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
-        ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-            yield from pool.map(
-                run_quietly, [fn] * len(args), *zip(*args, strict=True), chunksize=1
-            )
+        return
+    with task_pool(workers=workers, scheduler=scheduler, retries=retries) as own:
+        yield from own.map(fn, *zip(*args, strict=True))
 
 
-def _map_dask(fn, args, *, workers: int, scheduler: str, retries: int) -> Iterator[Any]:
+def _dask_client(workers: int, scheduler: str):
+    """A Dask client on a new ``LocalCluster`` or a running scheduler, and the cluster."""
     from distributed import Client, LocalCluster
 
     cluster = None
@@ -145,13 +220,4 @@ def _map_dask(fn, args, *, workers: int, scheduler: str, retries: int) -> Iterat
             f"scheduler {scheduler}: cannot connect ({exc}); start one with "
             "`dask scheduler` and `dask worker ADDRESS`, or use --scheduler local"
         ) from None
-    try:
-        futures = client.map(
-            run_quietly, [fn] * len(args), *zip(*args, strict=True), pure=False, retries=retries
-        )
-        for fut in futures:
-            yield fut.result()
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+    return client, cluster
