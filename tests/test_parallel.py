@@ -156,6 +156,25 @@ def os_pid():
     return os.getpid()
 
 
+def _trim_threshold(_):
+    import os
+
+    return os.environ.get("MALLOC_TRIM_THRESHOLD_")
+
+
+def test_a_local_cluster_starts_its_workers_without_dask_s_malloc_trim(monkeypatch):
+    # Dask's nannies set MALLOC_TRIM_THRESHOLD_=65536 (which made restorations 2-3x
+    # slower there); task_pool unsets it for the LocalCluster it starts
+    from vibalign.control._parallel import TRIM_VARIABLE, task_pool
+
+    monkeypatch.delenv(TRIM_VARIABLE, raising=False)
+    assert distributed.nanny._get_env_variables("distributed.nanny.pre-spawn-environ").get(
+        TRIM_VARIABLE
+    ), "this Dask no longer sets the trim threshold: drop the override"
+    with task_pool(workers=1, scheduler="local") as pool:
+        assert list(pool.map(_trim_threshold, range(2))) == [None, None]
+
+
 def test_pool_keeps_order():
     assert list(map_tasks(abs, [3, -1, -7], workers=2)) == [3, 1, 7]
 

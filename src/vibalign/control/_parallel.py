@@ -29,6 +29,11 @@ _TCP = re.compile(r"^tcp://[^\s:/]+:\d{1,5}$")
 CONNECT_TIMEOUT_S = 20.0
 
 
+#: glibc's trim threshold, which Dask's nannies set for their workers (see _dask_client)
+TRIM_VARIABLE = "MALLOC_TRIM_THRESHOLD_"
+_NANNY_ENV = "distributed.nanny.pre-spawn-environ"
+
+
 def check_scheduler(scheduler: str | None) -> str | None:
     """Validate a ``--scheduler`` value: None, ``"local"`` or ``"tcp://HOST:PORT"``."""
     if scheduler is None:
@@ -198,18 +203,24 @@ def map_tasks(
 
 def _dask_client(workers: int, scheduler: str):
     """A Dask client on a new ``LocalCluster`` or a running scheduler, and the cluster."""
+    import dask
     from distributed import Client, LocalCluster
 
     cluster = None
     try:
         if scheduler == "local":
-            cluster = LocalCluster(
-                n_workers=workers,
-                threads_per_worker=1,
-                processes=True,
-                host="127.0.0.1",
-                dashboard_address=None,
-            )
+            # Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536, which also
+            # fixes glibc's mmap threshold: every large numpy temporary is then mapped
+            # and page-faulted afresh, and a restoration ran 2-3x slower on a worker
+            # than in a process pool (measured).  None unsets it for these workers.
+            with dask.config.set({f"{_NANNY_ENV}.{TRIM_VARIABLE}": None}):
+                cluster = LocalCluster(
+                    n_workers=workers,
+                    threads_per_worker=1,
+                    processes=True,
+                    host="127.0.0.1",
+                    dashboard_address=None,
+                )
             client = Client(cluster)
         else:
             client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
