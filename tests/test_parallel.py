@@ -3,16 +3,18 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from vibalign import DeviceError, InputError
+from vibalign import DeviceError, InputError, VibalignWarning
 from vibalign.control._benchmark import run_trial, trial_specs
 from vibalign.control._config import RestoreConfig
 from vibalign.control._parallel import check_scheduler, map_tasks
@@ -34,7 +36,7 @@ def _dask_command() -> list[str]:
 class Cluster:
     """``dask scheduler`` and ``dask worker`` processes on 127.0.0.1, stopped by :meth:`close`."""
 
-    def __init__(self, tmp: Path, n_workers: int = 2):
+    def __init__(self, tmp: Path, n_workers: int = 2, worker_env: dict[str, str] | None = None):
         self.procs: list[subprocess.Popen] = []
         self.workers: list[subprocess.Popen] = []
         sched_file = tmp / "scheduler.json"
@@ -58,6 +60,7 @@ class Cluster:
                 [*base, "worker", self.address, "--nthreads", "1", "--no-nanny",
                  "--host", "127.0.0.1", "--no-dashboard", "--death-timeout", "60"],
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                env={**os.environ, **(worker_env or {})},
             )  # fmt: skip
             self.procs.append(w)
             self.workers.append(w)
@@ -183,9 +186,31 @@ def test_benchmark_trials_on_a_cluster_equal_the_local_run_bit_for_bit(cluster):
     specs = trial_specs(1, preset="small", axes=("translation",))[:2]
     cfgs = [RestoreConfig(axis="translation").to_dict()] * len(specs)
     local = list(map_tasks(run_trial, specs, cfgs, workers=1))
-    remote = list(map_tasks(run_trial, specs, cfgs, scheduler=cluster.address))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", VibalignWarning)  # workers without the malloc trim
+        remote = list(map_tasks(run_trial, specs, cfgs, scheduler=cluster.address))
     assert [r["id"] for r in remote] == [s["id"] for s in specs]
     assert _without_timing(remote) == _without_timing(local)
+
+
+def test_workers_with_dask_s_malloc_trim_are_warned_about(tmp_path):
+    trimmed = Cluster(tmp_path, n_workers=1, worker_env={"MALLOC_TRIM_THRESHOLD_": "65536"})
+    try:
+        with pytest.warns(VibalignWarning, match="1 Dask worker.*MALLOC_TRIM_THRESHOLD_"):
+            assert list(map_tasks(abs, [-2, 3], scheduler=trimmed.address)) == [2, 3]
+    finally:
+        trimmed.close()
+
+
+def test_the_cli_prints_a_library_warning_as_one_line(capsys):
+    from vibalign.cli import _one_line_warnings
+
+    with warnings.catch_warnings():  # restores warnings.showwarning after
+        warnings.simplefilter("always")
+        _one_line_warnings()
+        _one_line_warnings()  # twice: still one line per warning
+        warnings.warn("slow workers; fix them\nmore detail", VibalignWarning, stacklevel=1)
+    assert capsys.readouterr().err == "vibalign: warning: slow workers; fix them\n"
 
 
 def test_a_worker_killed_mid_run_is_retried_and_the_result_is_complete(cluster):

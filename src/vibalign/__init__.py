@@ -18,6 +18,7 @@ from ._errors import (
     SourceEndedError,
     StopRequested,
     VibalignError,
+    VibalignWarning,
     VibratorFaultError,
 )
 from ._types import Axis, FrameBatch, Pose, ProbeMove, Status
@@ -55,6 +56,7 @@ __all__ = [
     "StopRequested",
     "StreamingEnergy",
     "VibalignError",
+    "VibalignWarning",
     "VibratorFaultError",
     "__version__",
     "bandpass_energy",

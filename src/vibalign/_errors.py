@@ -16,6 +16,7 @@ __all__ = [
     "SourceEndedError",
     "StopRequested",
     "VibalignError",
+    "VibalignWarning",
     "VibratorFaultError",
 ]
 
@@ -62,3 +63,8 @@ class StopRequested(Exception):
     Raised inside :func:`vibalign.control.restore` by a guarded device once Stop was
     pressed; ``restore`` then stops the robot and ends the session with status "stopped".
     """
+
+
+class VibalignWarning(UserWarning):
+    """Something works but not as it should, and the user can fix it (the message says how);
+    the CLI prints it as one ``vibalign: warning:`` line."""

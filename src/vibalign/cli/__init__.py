@@ -5,10 +5,13 @@ Each command group lives in its own module with a ``register(app)`` function.
 
 from __future__ import annotations
 
+import warnings
+
 import typer
 
 from .. import __version__
-from . import _energy, _hardware, _locate, _monitor, _restore, _session, _sim, _study
+from .._errors import VibalignWarning
+from . import _common, _energy, _hardware, _locate, _monitor, _restore, _session, _sim, _study
 
 __all__ = ["app", "main"]
 
@@ -34,6 +37,23 @@ def _root(
     ),
 ) -> None:
     """Vibration-based needle alignment for robotic ultrasound."""
+    _one_line_warnings()
+
+
+def _one_line_warnings() -> None:
+    """The library's :class:`VibalignWarning` as one ``vibalign: warning:`` line on stderr."""
+    shown = warnings.showwarning
+    if getattr(shown, "_vibalign", False):
+        return
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, VibalignWarning):
+            _common.warn(str(message).splitlines()[0])
+        else:
+            shown(message, category, filename, lineno, file, line)
+
+    show._vibalign = True
+    warnings.showwarning = show
 
 
 for _module in (_energy, _locate, _sim, _restore, _session, _hardware, _monitor, _study):

@@ -224,6 +224,7 @@ def _dask_client(workers: int, scheduler: str):
             client = Client(cluster)
         else:
             client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
+            _warn_if_trimmed(client)
     except (OSError, TimeoutError) as exc:
         if cluster is not None:
             cluster.close()
@@ -232,3 +233,26 @@ def _dask_client(workers: int, scheduler: str):
             "`dask scheduler` and `dask worker ADDRESS`, or use --scheduler local"
         ) from None
     return client, cluster
+
+
+def _trim_threshold() -> str | None:
+    import os
+
+    return os.environ.get(TRIM_VARIABLE)
+
+
+def _warn_if_trimmed(client) -> None:
+    """Warn when the cluster's workers run with Dask's malloc trim (see _dask_client)."""
+    import warnings
+
+    from .._errors import VibalignWarning
+
+    trimmed = sorted(w for w, v in client.run(_trim_threshold).items() if v is not None)
+    if trimmed:
+        warnings.warn(
+            f"{len(trimmed)} Dask worker(s) run with {TRIM_VARIABLE} set (Dask's nanny "
+            "default), which makes simulations 2-3x slower; start them with "
+            f"distributed.nanny.pre-spawn-environ.{TRIM_VARIABLE}: null (docs/scaling.md)",
+            VibalignWarning,
+            stacklevel=2,
+        )
