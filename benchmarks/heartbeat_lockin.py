@@ -9,7 +9,7 @@ and report it on others.  Writes ``benchmarks/results/heartbeat_lockin.json`` an
 a table.
 
     python benchmarks/heartbeat_lockin.py [--seeds 3 4 5 6 7 8] [--windows 4] [--offset-mm 0]
-        [--amplitude-mm 0.2] [--hz 1.2] [--direction-deg 90]
+        [--amplitude-mm 0.2] [--hz 1.2] [--direction-deg 90] [--rows 96]
 """
 
 from __future__ import annotations
@@ -49,12 +49,20 @@ def main() -> None:
     ap.add_argument("--amplitude-mm", type=float, default=0.2, help="heartbeat amplitude")
     ap.add_argument("--hz", type=float, default=1.2, help="heartbeat frequency")
     ap.add_argument("--direction-deg", type=float, default=90.0, help="90 = axial, 0 = lateral")
+    ap.add_argument(
+        "--rows", type=int, default=None,
+        help="image rows over the same depth (the small preset has 96: 0.17 mm, more than "
+        "the axial PSF's sigma of 0.12 mm; a finer grid shows what the splat's pixel grid "
+        "adds to the change)",
+    )  # fmt: skip
     ap.add_argument("--out", default="benchmarks/results/heartbeat_lockin.json")
     args = ap.parse_args()
     rows = []
     print(f"{'seed':>5} {'plain':>8} {'displacement':>13}   (change of lock-in E)")
     for seed in args.seeds:
         pose = {"offset_mm": args.offset_mm}
+        if args.rows is not None:
+            pose["shape"] = (args.rows, 96)
         still = mean_energies(seed, args.windows, **pose)
         beat = mean_energies(
             seed,
