@@ -54,6 +54,7 @@ from vibalign.energy import (
     vibration_energy,
 )
 from vibalign.sim import SimWorld
+from vibalign.sim._config import PRESETS
 
 CONDITIONS: dict[str, dict] = {
     "baseline": {},
@@ -64,6 +65,11 @@ CONDITIONS: dict[str, dict] = {
     "noise_-22dB": {"noise_db": -22.0},
 }
 CONDITIONS["all"] = {k: v for c in list(CONDITIONS.values()) for k, v in c.items()}
+# the realistic preset's disturbances (its nuisances and electronic noise) on this scene
+CONDITIONS["realistic_preset"] = {
+    **PRESETS["realistic"]["nuisance"],
+    "noise_db": PRESETS["realistic"]["imaging"]["noise_db"],
+}
 METRICS = (
     "paper",
     "inclusive",
