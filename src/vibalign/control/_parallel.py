@@ -247,10 +247,14 @@ def _warn_if_trimmed(client) -> None:
 
     from .._errors import VibalignWarning
 
-    trimmed = sorted(w for w, v in client.run(_trim_threshold).items() if v is not None)
+    try:
+        found = client.run(_trim_threshold)
+    except Exception:  # advisory only: a worker that cannot answer runs the tasks anyway
+        return
+    trimmed = sum(v is not None for v in found.values())
     if trimmed:
         warnings.warn(
-            f"{len(trimmed)} Dask worker(s) run with {TRIM_VARIABLE} set (Dask's nanny "
+            f"{trimmed} Dask worker(s) run with {TRIM_VARIABLE} set (Dask's nanny "
             "default), which makes simulations 2-3x slower; start them with "
             f"distributed.nanny.pre-spawn-environ.{TRIM_VARIABLE}: null (docs/scaling.md)",
             VibalignWarning,
