@@ -130,11 +130,11 @@ def bench_vibration_stream(method: str, pushes: int = 60) -> dict:
     return {"method": method, "push_ms": push_ms, "estimate_ms": 1e3 * (time.perf_counter() - t0)}
 
 
-def bench_stream(dtype, repeats: int, pushes: int = 240) -> dict:
+def bench_stream(dtype, repeats: int, pushes: int = 240, kernels: str = "auto") -> dict:
     x = _frames(dtype, t=T + pushes, seed=1)
     per_push, per_push_metric, worst = [], [], []
     for _ in range(max(1, min(repeats, 3))):
-        s = StreamingEnergy((H, W), fs=FS, window=T, band=BAND)
+        s = StreamingEnergy((H, W), fs=FS, window=T, band=BAND, kernels=kernels)
         s.extend(x[:T])
         steps = []
         t_all = time.perf_counter()
@@ -156,6 +156,7 @@ def bench_stream(dtype, repeats: int, pushes: int = 240) -> dict:
     heat_ms = 1e3 * (time.perf_counter() - t0)
     resync_ms = _median_ms(s._resync, max(1, min(repeats, 3)))  # exact recompute from ring
     return {
+        "kernels": s.kernels,
         "resync_ms": resync_ms,
         "resync_every": s.resync_every,
         "resync_amortised_ms": resync_ms / s.resync_every,
@@ -183,9 +184,23 @@ def bench_stream_vs_baseline(path: str, dtype, rounds: int = 15, run: int = 40) 
     ratios of adjacent runs, so a load change hits both.
     """
     base_cls = _load_streaming(path).StreamingEnergy
-    x = _frames(dtype, t=T + 120, seed=3)  # 120 distinct frames after the fill, reused
-    new = StreamingEnergy((H, W), fs=FS, window=T, band=BAND, resync_every=10**9)
     old = base_cls((H, W), fs=FS, window=T, band=BAND, resync_every=10**9)
+    return _alternate(old, dtype, rounds=rounds, run=run)
+
+
+def bench_stream_kernels(dtype, rounds: int = 15, run: int = 40) -> dict:
+    """The numpy push (baseline) and the compiled one (current), side by side."""
+    old = StreamingEnergy((H, W), fs=FS, window=T, band=BAND, resync_every=10**9, kernels="numpy")
+    return {
+        "baseline": "numpy",
+        "current": "numba",
+        **_alternate(old, dtype, rounds=rounds, run=run, kernels="numba"),
+    }
+
+
+def _alternate(old, dtype, *, rounds: int, run: int, kernels: str = "auto") -> dict:
+    x = _frames(dtype, t=T + 120, seed=3)  # 120 distinct frames after the fill, reused
+    new = StreamingEnergy((H, W), fs=FS, window=T, band=BAND, resync_every=10**9, kernels=kernels)
     new.extend(x[:T])
     old.extend(x[:T])
     pairs, k = [], 0
@@ -266,7 +281,15 @@ def main() -> None:
 
     load_before = os.getloadavg()
     batch = [bench_batch(d, args.repeats) for d in (np.float32, np.uint8)]
-    stream = [bench_stream(d, args.repeats) for d in (np.uint8, np.float32)]
+    kernel_names = ["numpy"] + (["numba"] if importlib.util.find_spec("numba") else [])
+    stream = [
+        bench_stream(d, args.repeats, kernels=k)
+        for k in kernel_names
+        for d in (np.uint8, np.float32)
+    ]
+    vs_kernels = (
+        [bench_stream_kernels(d) for d in (np.uint8, np.float32)] if "numba" in kernel_names else []
+    )
     vib_stream = [bench_vibration_stream(m) for m in ("tracked", "lockin")]
     cross = [] if args.no_crossover else bench_crossover(args.repeats)
     dev = bench_device(args.device, args.repeats) if args.device != "cpu" else []
@@ -287,6 +310,7 @@ def main() -> None:
         "crossover": cross,
         "device": dev,
         "streaming_vs_baseline": vs_base,
+        "streaming_numba_vs_numpy": vs_kernels,
         "machine": {
             "cpus": os.cpu_count(),
             "platform": platform.platform(),
@@ -319,13 +343,14 @@ def main() -> None:
         f"{TARGETS['fast_vs_floor']:g}x, streaming <= {TARGETS['stream_ms_per_frame']:g} ms"
     )
     print(
-        f"{'stream':8} {'push':>8} {'push+metric':>12} {'worst push':>11} {'heatmap':>8} "
-        f"{'resync (every N)':>18}"
+        f"{'stream':8} {'kernels':>7} {'push':>8} {'push+metric':>12} {'worst push':>11} "
+        f"{'heatmap':>8} {'resync (every N)':>18}"
     )
     for r in stream:
         print(
-            f"{r['dtype']:8} {r['push_ms']:6.2f}ms {r['push_and_metric_ms']:10.2f}ms "
-            f"{r['worst_push_ms']:9.2f}ms {r['heatmap_ms']:6.2f}ms "
+            f"{r['dtype']:8} {r['kernels']:>7} {r['push_ms']:6.2f}ms "
+            f"{r['push_and_metric_ms']:10.2f}ms {r['worst_push_ms']:9.2f}ms "
+            f"{r['heatmap_ms']:6.2f}ms "
             f"{r['resync_ms']:8.1f}ms ({r['resync_every']}) = {r['resync_amortised_ms']:.3f}ms/push"
         )
     print(f"{'tracked':8} {'tracked':>8} {'fast':>8} {'tracked/fast (median of pairs)':>31}")
@@ -350,6 +375,12 @@ def main() -> None:
         print(
             f"{r['device']} {r['dtype']:8} cpu {r['cpu_ms']:6.1f}ms device {r['device_ms']:6.1f}ms "
             f"cpu/device {r['cpu_vs_device']:5.2f}x  max rel diff {r['max_rel_diff_vs_cpu']:.1e}"
+        )
+    for r in vs_kernels:
+        print(
+            f"push {r['dtype']:8} numpy {r['baseline_ms']:5.2f}ms numba {r['current_ms']:5.2f}ms "
+            f"numba/numpy {r['current_vs_baseline']:4.2f}x ({r['pushes']} pushes each, "
+            f"alternating runs)  max rel diff {r['max_rel_diff']:.1e}"
         )
     for r in vs_base:
         print(

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import importlib.util
+import sys
+
 import numpy as np
 import pytest
 
-from vibalign import InputError
+from vibalign import ConfigError, InputError
 from vibalign.energy import StreamingEnergy, _streaming, bandpass_energy
 
 
@@ -22,11 +25,17 @@ def _rel(a, b):
     return float(np.max(np.abs(a - b) / np.abs(b)))
 
 
+KERNELS = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(
+    importlib.util.find_spec("numba") is None, reason="numba not installed"))]  # fmt: skip
+
+
+@pytest.mark.parametrize("kernels", KERNELS)
 @pytest.mark.parametrize("dtype", [np.float64, np.float32, np.uint8])
 @pytest.mark.parametrize(("window", "band"), [(60, (1.5, 2.5)), (45, (0.5, 4.0)), (17, (1.0, 3.0))])
-def test_streamed_equals_one_shot_at_every_push(dtype, window, band):
+def test_streamed_equals_one_shot_at_every_push(dtype, window, band, kernels):
     x = _frames(3 * window + 7, dtype=dtype)
-    s = StreamingEnergy(x.shape[1:], fs=30.0, window=window, band=band)
+    s = StreamingEnergy(x.shape[1:], fs=30.0, window=window, band=band, kernels=kernels)
+    assert s.kernels == kernels
     for i, frame in enumerate(x):
         assert s.push(frame) is s
         assert s.count == i + 1
@@ -45,12 +54,47 @@ def test_blocks_and_axpy_chunks_split_the_image_exactly(monkeypatch, dtype):
     monkeypatch.setattr(_streaming, "_PUSH_BLOCK", 10)
     monkeypatch.setattr(_streaming, "_AXPY_CHUNK", 4)
     x = _frames(100, shape=(7, 9), dtype=dtype)
-    s = StreamingEnergy((7, 9), fs=30.0, window=40, band=(1.0, 3.0))
+    s = StreamingEnergy((7, 9), fs=30.0, window=40, band=(1.0, 3.0), kernels="numpy")
     for i, frame in enumerate(x, start=1):
         s.push(frame)
         if i >= 40 and i % 7 == 0:
             ref = bandpass_energy(x[i - 40 : i], fs=30.0, band=(1.0, 3.0))
             assert _rel(s.heatmap, ref) <= 1e-6, i
+
+
+@pytest.mark.parametrize("kernels", KERNELS[1:])
+def test_compiled_push_equals_the_numpy_push(kernels):
+    # a wide band (3 bins), uint8 frames, then a float frame that upcasts the ring
+    x = _frames(130, shape=(50, 61), dtype=np.uint8, seed=3)
+    fast = StreamingEnergy((50, 61), fs=30.0, window=40, band=(1.0, 3.0), kernels=kernels)
+    ref = StreamingEnergy((50, 61), fs=30.0, window=40, band=(1.0, 3.0), kernels="numpy")
+    pushed = x.astype(np.float64)
+    pushed[100] += 0.25
+    for i, frame in enumerate(x):
+        f = pushed[i] if i == 100 else frame
+        fast.push(f)
+        ref.push(f)
+        if fast.ready and i % 9 == 0:
+            np.testing.assert_allclose(fast.heatmap, ref.heatmap, rtol=1e-12, atol=0)
+    batch = bandpass_energy(pushed[-40:], fs=30.0, band=(1.0, 3.0))
+    np.testing.assert_allclose(fast.heatmap, batch, rtol=1e-6)
+
+
+@pytest.mark.parametrize("kernels", KERNELS[1:])
+def test_auto_kernels_compile_only_for_large_images(kernels):
+    assert StreamingEnergy((3, 4), fs=30.0, window=60).kernels == "numpy"
+    assert StreamingEnergy((256, 256), fs=30.0, window=60).kernels == kernels
+
+
+def test_kernels_option_is_validated(monkeypatch):
+    with pytest.raises(InputError, match="kernels must be one of auto, numba, numpy"):
+        StreamingEnergy((3, 4), fs=30.0, window=60, kernels="cuda")
+    # without numba: "auto" falls back to numpy, "numba" says how to get it
+    monkeypatch.setitem(sys.modules, "numba", None)
+    monkeypatch.delitem(sys.modules, "vibalign.energy._numba_push", raising=False)
+    assert StreamingEnergy((300, 300), fs=30.0, window=60).kernels == "numpy"
+    with pytest.raises(ConfigError, match=r"kernels='numba' needs numba: pip install"):
+        StreamingEnergy((3, 4), fs=30.0, window=60, kernels="numba")
 
 
 def test_image_larger_than_one_push_block():

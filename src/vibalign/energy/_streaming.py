@@ -7,7 +7,7 @@ import math
 import numpy as np
 from scipy.linalg import blas
 
-from .._errors import InputError
+from .._errors import ConfigError, InputError
 from ._core import (
     _bin_weights,
     _check_bins,
@@ -30,7 +30,32 @@ _AXPY_CHUNK = 8192
 # Exact integer difference of two frames of an unsigned ring dtype (no float rounding).
 _INT_DIFF = {np.dtype(np.uint8): np.int16, np.dtype(np.uint16): np.int32}
 
+#: The push's implementations: "numba" (compiled, one pass), "numpy" (BLAS axpy in
+#: blocks) or "auto" (numba for images of at least _AUTO_MIN_PIXELS when it imports).
+PUSH_KERNELS = ("auto", "numba", "numpy")
+# Below this many pixels "auto" stays with numpy: importing numba and loading the cached
+# kernel (0.5-1 s once per process, about 1 s more per frame dtype when not cached) costs
+# more than a small image's pushes save.
+_AUTO_MIN_PIXELS = 1 << 16
+
 __all__ = ["StreamingEnergy"]
+
+
+def _push_kernel(kernels: str, n_pixels: int):
+    """The compiled update for ``kernels`` (None: the numpy path)."""
+    if kernels not in PUSH_KERNELS:
+        raise InputError(f"kernels must be one of {', '.join(PUSH_KERNELS)}, got {kernels!r}")
+    if kernels == "numpy" or (kernels == "auto" and n_pixels < _AUTO_MIN_PIXELS):
+        return None
+    try:
+        from ._numba_push import sliding_dft_update
+    except ImportError:
+        if kernels == "auto":
+            return None
+        raise ConfigError(
+            "kernels='numba' needs numba: pip install 'vibalign[fast]' (or kernels='numpy')"
+        ) from None
+    return sliding_dft_update
 
 
 def _all_finite(flat: np.ndarray) -> bool:
@@ -74,6 +99,12 @@ class StreamingEnergy:
         resync only bounds the worst case.
     channel_order : {"rgb", "bgr"}
         Channel order of colour frames ``(H, W, 3)``.
+    kernels : {"auto", "numba", "numpy"}
+        Implementation of :meth:`push`: ``"numba"`` a compiled single pass over the pixels
+        (needs ``vibalign[fast]``; compiled once per frame dtype and cached on disk),
+        ``"numpy"`` BLAS updates in cache-sized blocks, ``"auto"`` (default) numba when it
+        is installed and the image has at least 65 536 pixels.  Both give the same energy
+        to about 1e-12; their speeds are in docs/energy.md ("Speed").
 
     Attributes
     ----------
@@ -93,8 +124,11 @@ class StreamingEnergy:
         inclusive: bool = False,
         resync_every: int | None = None,
         channel_order: str = "rgb",
+        kernels: str = "auto",
     ) -> None:
         h, w = validate_shape(shape)
+        self._update = _push_kernel(kernels, h * w)
+        self.kernels = "numpy" if self._update is None else "numba"
         self.fs = validate_fs(fs)
         self.band = validate_band(band, fs=self.fs)
         if int(window) != window or window < 2:
@@ -116,6 +150,9 @@ class StreamingEnergy:
         phase = 2.0 * np.pi * np.outer(bins, np.arange(self.window)) / self.window
         self._cos = np.cos(phase)  # (K, N): phase of slot j for bin k
         self._sin = np.sin(phase)
+        # per slot, contiguous: what the compiled update takes for each bin
+        self._slot_cos = np.ascontiguousarray(self._cos.T)
+        self._slot_neg_sin = np.ascontiguousarray(-self._sin.T)
         self.reset()
 
     # -- state ---------------------------------------------------------------------------
@@ -174,6 +211,20 @@ class StreamingEnergy:
         # NaN/inf would poison the state: check before anything changes
         if np.issubdtype(x.dtype, np.floating) and not _all_finite(flat):
             raise InputError("frame contains non-finite values (NaN or inf); clean it first")
+        if self._update is not None:
+            self._update(
+                flat, old, self._re, self._im, self._slot_cos[slot], self._slot_neg_sin[slot]
+            )
+        else:
+            self._push_numpy(x, flat, old, slot)
+        self.count += 1
+        self._since_sync += 1
+        self._heat = None
+        if self._since_sync >= self.resync_every and self.ready:
+            self._resync()
+        return self
+
+    def _push_numpy(self, x, flat, old, slot) -> None:
         int_diff = _INT_DIFF.get(self._ring.dtype) if np.issubdtype(x.dtype, np.integer) else None
         if int_diff is not None and (self._int_diff is None or self._int_diff.dtype != int_diff):
             self._int_diff = np.empty(self._diff.size, dtype=int_diff)
@@ -205,12 +256,6 @@ class StreamingEnergy:
                         axpy(diff, re, m, c, o, 1, a + o)
                     if s:
                         axpy(diff, im, m, s, o, 1, a + o)
-        self.count += 1
-        self._since_sync += 1
-        self._heat = None
-        if self._since_sync >= self.resync_every and self.ready:
-            self._resync()
-        return self
 
     def extend(self, frames) -> StreamingEnergy:
         """Push every frame of a ``(n, H, W)`` (or ``(n, H, W, 3)``) block in order."""
@@ -266,5 +311,5 @@ class StreamingEnergy:
     def __repr__(self) -> str:
         return (
             f"StreamingEnergy(shape={self.shape}, fs={self.fs:g}, window={self.window}, "
-            f"band={self.band}, count={self.count})"
+            f"band={self.band}, kernels={self.kernels!r}, count={self.count})"
         )
