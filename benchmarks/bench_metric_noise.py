@@ -12,10 +12,11 @@ clean baseline) a simulated world (preset "small") is imaged at the aligned pose
 - ``heartbeat_change``: E with the heartbeat over E without it, same seed and pose.
 
 Metrics: ``paper`` (bandpass_energy + energy_metric), ``inclusive`` (the band edges on
-bins kept), ``tracked``, ``lockin`` (motor readback), ``lockin_norm`` (lock-in with the
-amplitude normalisation, its exponent calibrated from a readback amplitude sweep on a
-world of another seed; ``lockin_norm_default`` with the library's default
-``AMPLITUDE_EXPONENT``, ``lockin_norm_p2`` with the small-motion exponent 2),
+bins kept), ``tapered`` (the Hann-tapered band energy, edges kept), ``tracked``,
+``lockin`` (motor readback), ``lockin_norm`` (lock-in with the amplitude normalisation,
+its exponent calibrated from a readback amplitude sweep on a world of another seed;
+``lockin_norm_default`` with the library's default ``AMPLITUDE_EXPONENT``,
+``lockin_norm_p2`` with the small-motion exponent 2),
 ``tracked_nuis`` / ``lockin_nuis`` (``nuisance=True``), ``lockin_mc`` (``motion="rigid"``),
 ``lockin_disp`` (``motion="displacement"``), ``lockin_disp_norm`` (displacement and
 normalisation) and ``all_in`` (lock-in with rigid compensation, nuisance regression and
@@ -54,7 +55,7 @@ from vibalign.energy import (
     vibration_energy,
 )
 from vibalign.sim import SimWorld
-from vibalign.sim._config import PRESETS
+from vibalign.sim._config import PRESETS, REALISTIC_HEARTBEAT
 
 CONDITIONS: dict[str, dict] = {
     "baseline": {},
@@ -70,9 +71,16 @@ CONDITIONS["realistic_preset"] = {
     **PRESETS["realistic"]["nuisance"],
     "noise_db": PRESETS["realistic"]["imaging"]["noise_db"],
 }
+# ... without its heartbeat, and its heartbeat alone: which disturbance costs which metric
+CONDITIONS["realistic_no_heartbeat"] = {
+    **CONDITIONS["realistic_preset"],
+    "heartbeat_amplitude_mm": 0.0,
+}
+CONDITIONS["realistic_heartbeat_only"] = dict(REALISTIC_HEARTBEAT)
 METRICS = (
     "paper",
     "inclusive",
+    "tapered",
     "tracked",
     "lockin",
     "lockin_norm",
@@ -99,6 +107,8 @@ def _estimates(f, fs, ts, ref, exponent: float) -> dict[str, tuple[float, float]
     paper = vibration_energy(f, method="paper", **common)  # E is energy_metric(bandpass)
     out["paper"] = (paper.energy, paper.stderr)
     out["inclusive"] = (energy_metric(bandpass_energy(f, fs=fs, inclusive=True)), math.nan)
+    tapered = vibration_energy(f, method="tapered", **common)
+    out["tapered"] = (tapered.energy, tapered.stderr)
     tracked = vibration_energy(f, **common)
     out["tracked"] = (tracked.energy, tracked.stderr)
     lk = vibration_energy(f, **lock)
@@ -250,7 +260,7 @@ def main() -> None:
         targets["heartbeat_lockin_change<=0.05"] = abs(heartbeat_change["lockin"]) <= 0.05
         targets["heartbeat_lockin_disp_change<=0.05"] = abs(heartbeat_change["lockin_disp"]) <= 0.05
     if ratio_all:
-        for m in ("tracked", "lockin_disp", "lockin_disp_norm"):
+        for m in ("tracked", "tapered", "lockin_disp", "lockin_disp_norm"):
             targets[f"all_slope_to_noise>=3x_paper({m})"] = ratio_all[m] >= 3.0
     doc = {
         "benchmark": "metric_noise",

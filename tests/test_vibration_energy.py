@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from vibalign import EnergyEstimate, InputError, vibration_energy
-from vibalign.energy import bandpass_energy, energy_metric, estimate_frequency
+from vibalign.energy import (
+    MeasureSettings,
+    bandpass_energy,
+    energy_metric,
+    estimate_frequency,
+    tapered_band_energy,
+)
 
 FS = 30.0
 T = 60
@@ -355,3 +361,91 @@ def test_displacement_lockin_keeps_the_energy_under_a_heartbeat():
     assert all(e.extra["motion_knots"] > 2 for e in moving["displacement"])
     with pytest.raises(InputError, match="motion='displacement'"):
         vibration_energy(moving[None][0].heatmap[None].repeat(60, 0), fs=FS, motion="displacement")
+
+
+# -- tapered: the paper's band energy of the Hann-tapered window --------------------------
+
+
+@pytest.mark.parametrize("phase", [0.0, 0.3, 2.0])
+def test_tapered_equals_paper_for_a_clean_sinusoid_on_a_bin(phase):
+    # 2 Hz at T = 60 is bin 4; its neighbours (1.5 and 2.5 Hz) are the band's edges
+    x = _scene(2.0, phase=phase)
+    heat = tapered_band_energy(x, fs=FS)
+    np.testing.assert_allclose(heat, bandpass_energy(x, fs=FS), rtol=1e-9, atol=1e-9)
+    est = vibration_energy(x, fs=FS, method="tapered")
+    assert est.method == "tapered" and est.f_vib_hz == pytest.approx(2.0, abs=1e-5)
+    np.testing.assert_array_equal(est.heatmap, heat)
+    assert est.energy == pytest.approx(energy_metric(bandpass_energy(x, fs=FS)), rel=1e-9)
+
+
+@pytest.mark.parametrize("f", [1.9, 2.1])
+def test_tapered_loses_less_than_the_paper_off_the_bin(f):
+    on_bin = tapered_band_energy(_scene(2.0), fs=FS).mean()
+    x = _scene(f)
+    assert tapered_band_energy(x, fs=FS).mean() > 0.93 * on_bin
+    assert energy_metric(bandpass_energy(x, fs=FS)) < 0.9 * on_bin
+
+
+def test_tapered_keeps_the_bins_whose_main_lobe_fits_the_band():
+    # T = 120: bins of 0.25 Hz; (1.5, 2.5) keeps 1.75, 2.0 and 2.25 Hz, and the centre
+    # (2.0 Hz, on a bin) has the paper's energy over the longer window
+    x = _scene(2.0, t=120)
+    np.testing.assert_allclose(
+        tapered_band_energy(x, fs=FS), bandpass_energy(x, fs=FS), rtol=1e-9, atol=1e-9
+    )
+    with pytest.raises(InputError, match=r"narrower than the tapered window's main lobe"):
+        tapered_band_energy(_scene(2.0), fs=FS, band=(1.6, 2.4))  # 0.8 Hz < 2 x 0.5 Hz
+
+
+def test_tapered_does_not_let_motion_outside_the_band_leak_into_it():
+    # a large slow swing (breathing-like) and a drift (an additive pure tone near the band
+    # leaks only a little less: the simulator's heartbeat gain comes from the speckle's
+    # broadband response to the motion, docs/energy.md)
+    n = np.arange(T) / FS
+    gains = np.random.default_rng(5).normal(size=(12, 14))
+    signal = tapered_band_energy(_scene(2.0), fs=FS).mean()
+    for motion in (
+        40.0 * np.sin(2 * np.pi * 0.25 * n + 0.7),
+        15.0 * n,
+    ):
+        x = 100.0 + gains[None] * motion[:, None, None]
+        paper_leak = energy_metric(bandpass_energy(x, fs=FS))
+        tapered_leak = tapered_band_energy(x, fs=FS).mean()
+        assert paper_leak > 0.15 * signal  # the rectangular window's leak is a good part of it
+        assert tapered_leak < 0.1 * paper_leak
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.uint16])
+def test_tapered_integer_and_float32_input_agree_with_float64(dtype):
+    x = np.round(_scene(2.1, amp=20.0, noise=2.0) * (10 if dtype == np.uint16 else 1))
+    ref = tapered_band_energy(x, fs=FS)
+    np.testing.assert_allclose(tapered_band_energy(x.astype(dtype), fs=FS), ref, rtol=1e-5)
+
+
+def test_tapered_removes_the_mean_when_the_band_reaches_bin_one():
+    # T = 20 at 10 Hz: bins of 0.5 Hz; the band (0, 1.6) keeps bins 1 and 2
+    n = np.arange(20) / 10.0
+    x = 3.0 * np.sin(2 * np.pi * 1.0 * n)[:, None, None] * np.ones((1, 3, 4))
+    a = tapered_band_energy(x, fs=10.0, band=(0.0, 1.6))
+    np.testing.assert_allclose(tapered_band_energy(x + 1000.0, fs=10.0, band=(0.0, 1.6)), a)
+    assert a.min() > 0
+
+
+def test_tapered_stderr_matches_the_observed_spread():
+    energies, reported = [], []
+    clean = _scene(2.05, amp=2.0)
+    for seed in range(60):
+        noise = np.random.default_rng(100 + seed).normal(size=clean.shape)
+        est = vibration_energy(clean + noise, fs=FS, method="tapered")
+        energies.append(est.energy)
+        reported.append(est.stderr)
+    ratio = float(np.mean(reported)) / float(np.std(energies, ddof=1))
+    assert 0.7 < ratio < 2.5  # conservative (the signal-noise term takes its upper bound)
+
+
+def test_tapered_refuses_a_reference_and_motion_options():
+    with pytest.raises(InputError, match="motion needs metric='tracked' or 'lockin'"):
+        MeasureSettings(metric="tapered", motion="rigid")
+    assert MeasureSettings(metric="tapered").metric == "tapered"
+    with pytest.raises(InputError, match="use at least 60 frames or widen the band"):
+        tapered_band_energy(_scene(2.0, t=8), fs=FS)

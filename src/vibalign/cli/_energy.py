@@ -163,8 +163,9 @@ def energy(
         str,
         typer.Option(
             "--metric",
-            help="paper (the paper's band energy), tracked (follows the motor's frequency) "
-            "or lockin (demodulates at the motor phase from --reference).",
+            help="paper (the paper's band energy), tracked (follows the motor's frequency), "
+            "lockin (demodulates at the motor phase from --reference) or tapered (the "
+            "paper's band energy of the Hann-tapered window).",
         ),
     ] = "paper",
     reference: Annotated[

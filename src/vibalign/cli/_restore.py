@@ -138,7 +138,8 @@ def register(app: typer.Typer) -> None:
             typer.Option(
                 "--metric",
                 help="Energy of each window: paper (default), tracked (the motor's own "
-                "frequency) or lockin (the motor's phase from the vibrator's readback).",
+                "frequency), lockin (the motor's phase from the vibrator's readback) or "
+                "tapered (the band energy of the Hann-tapered window).",
             ),
         ] = None,
         motion: MotionOption = None,
@@ -284,7 +285,8 @@ def register(app: typer.Typer) -> None:
             typer.Option(
                 "--metric",
                 help="Energy of each window: paper, tracked (the motor's own "
-                "frequency) or lockin (the motor's phase from the vibrator's readback).",
+                "frequency), lockin (the motor's phase from the vibrator's readback) or "
+                "tapered (the band energy of the Hann-tapered window).",
             ),
         ] = "paper",
         motion: MotionOption = None,
@@ -451,7 +453,9 @@ def register(app: typer.Typer) -> None:
         ] = None,
         metric: Annotated[
             str,
-            typer.Option("--metric", help="Energy measured: paper (default), tracked or lockin."),
+            typer.Option(
+                "--metric", help="Energy measured: paper (default), tracked, lockin or tapered."
+            ),
         ] = "paper",
         sim_kernels: SimKernelsOption = None,
     ) -> None:

@@ -160,12 +160,13 @@ class RestoreConfig(Settings):
         Measured on the paper benchmark in simulation, 0.01 brought the peak closer at
         small offsets but lost the needle from 2.5-3 mm and 10-12.5 deg (far from the
         plane the few energetic pixels *are* the signal): see docs/results.md.
-    metric : {"paper", "tracked", "lockin"}
+    metric : {"paper", "tracked", "lockin", "tapered"}
         The energy every window is measured with (:class:`vibalign.energy.MeasureSettings`):
         ``paper`` (eqs. 1-2, the default), ``tracked`` (the motor's actual frequency, found
-        in the frames) or ``lockin`` (demodulated at the motor's phase from
-        :meth:`Vibrator.readback`; needs a vibrator that reports its angle).  See
-        docs/energy.md.
+        in the frames), ``lockin`` (demodulated at the motor's phase from
+        :meth:`Vibrator.readback`; needs a vibrator that reports its angle) or ``tapered``
+        (the paper's band energy of the Hann-tapered window, edges included: no leakage
+        from breathing or drift).  See docs/energy.md.
     motion : {None, "rigid", "displacement"}
         Tissue-motion handling of the ``tracked``/``lockin`` energy
         (:func:`vibalign.energy.vibration_energy`): ``"displacement"`` (``lockin`` only)
@@ -294,7 +295,7 @@ class RestoreConfig(Settings):
     vibration_amplitude_deg: _Positive = 10.0
     roi: _Roi | None = None
     trim: Annotated[float, Field(ge=0, lt=0.5, allow_inf_nan=False)] = 0.0
-    metric: Literal["paper", "tracked", "lockin"] = "paper"
+    metric: Literal["paper", "tracked", "lockin", "tapered"] = "paper"
     motion: Literal["rigid", "displacement"] | None = None
     normalise_amplitude: bool = False
     amplitude_exponent: Annotated[float, Field(ge=0, allow_inf_nan=False)] = AMPLITUDE_EXPONENT

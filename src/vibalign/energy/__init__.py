@@ -3,7 +3,8 @@
 ``bandpass_energy`` gives the per-pixel energy in a frequency band, ``energy_metric``
 its mean (E_avg), ``StreamingEnergy`` the same over a sliding window of pushed frames;
 ``vibration_energy`` follows the motor's actual frequency (``tracked``) or phase
-(``lockin``) and gives a standard error; ``locate_needle`` the shaft and tip in a heatmap.
+(``lockin``), or tapers the window (``tapered``), and gives a standard error;
+``locate_needle`` the shaft and tip in a heatmap.
 """
 
 from ._core import (
@@ -35,6 +36,7 @@ from ._vibration import (
     calibrate_amplitude_exponent,
     estimate_frequency,
     fit_reference,
+    tapered_band_energy,
     validate_reference,
     vibration_energy,
 )
@@ -66,6 +68,7 @@ __all__ = [
     "noise_floor",
     "resample_uniform",
     "rigid_shifts",
+    "tapered_band_energy",
     "to_grey",
     "validate_band",
     "validate_reference",

@@ -39,11 +39,12 @@ class MeasureSettings:
         Off-band used for the noise floor (Hz); None: no noise floor (``nan``).
     window : int
         Frames per measurement (what the loops acquire).
-    metric : {"paper", "tracked", "lockin"}
+    metric : {"paper", "tracked", "lockin", "tapered"}
         How the heatmap is made: ``paper`` is :func:`~vibalign.energy.bandpass_energy`
-        (eqs. 1-2, the default); ``tracked`` and ``lockin`` are
+        (eqs. 1-2, the default); ``tracked``, ``lockin`` and ``tapered`` are
         :func:`~vibalign.energy.vibration_energy` (the motor's own frequency from the
-        frames, or its phase from the vibrator's readback).
+        frames, its phase from the vibrator's readback, or the paper's band energy of
+        the Hann-tapered window).
     motion : {None, "rigid", "displacement"}
         Motion handling of :func:`~vibalign.energy.vibration_energy` (``tracked`` and
         ``lockin``; ``"displacement"`` needs ``lockin``): ``"displacement"`` keeps the
@@ -75,8 +76,10 @@ class MeasureSettings:
             raise InputError(f"metric must be one of {', '.join(METHODS)}, got {self.metric!r}")
         if self.motion not in MOTIONS:
             raise InputError(f"motion must be None, 'rigid' or 'displacement', got {self.motion!r}")
-        if self.motion is not None and self.metric == "paper":
-            raise InputError("motion needs metric='tracked' or 'lockin' (paper is eqs. 1-2 as is)")
+        if self.motion is not None and self.metric in ("paper", "tapered"):
+            raise InputError(
+                f"motion needs metric='tracked' or 'lockin' (metric={self.metric!r} takes none)"
+            )
         if self.motion == "displacement" and self.metric != "lockin":
             raise InputError("motion='displacement' needs metric='lockin' (the motor readback)")
         if self.normalise and self.metric != "lockin":

@@ -37,6 +37,7 @@ import numpy as np
 from .._errors import InputError
 from ._core import (
     _as_frames,
+    _bin_weights,
     _check_bins,
     _check_finite,
     _one_blas_thread,
@@ -57,11 +58,12 @@ __all__ = [
     "calibrate_amplitude_exponent",
     "estimate_frequency",
     "fit_reference",
+    "tapered_band_energy",
     "validate_reference",
     "vibration_energy",
 ]
 
-METHODS = ("tracked", "lockin", "paper")
+METHODS = ("tracked", "lockin", "paper", "tapered")
 #: Options of ``motion``: none, undo rigid motion by interpolation, or resolve the response
 #: by the measured displacement (lock-in).
 MOTIONS = (None, "rigid", "displacement")
@@ -509,6 +511,111 @@ def _harmonic_rows(t_rel, f_n, fs, avoid_hz, min_sep_hz) -> np.ndarray:
 # --------------------------------------------------------------------------------------
 # the estimator
 # --------------------------------------------------------------------------------------
+def _taper_bins(t: int, fs: float, band) -> np.ndarray:
+    """The rfft bins whose Hann main lobe (the bin +- one bin) lies inside the band."""
+    lo, hi = band
+    df = fs / t
+    k = np.arange(1, t // 2 + 1)
+    tol = 1e-9 * df
+    bins = k[((k - 1) * df >= lo - tol) & ((k + 1) * df <= hi + tol)]
+    if bins.size == 0:
+        need = int(math.ceil(2.0 * fs / (hi - lo) - 1e-9))
+        raise InputError(
+            f"band ({lo:g}, {hi:g}) Hz is narrower than the tapered window's main lobe "
+            f"(3 bins of fs/T = {df:g} Hz): use at least {need} frames or widen the band "
+            f"to 2 fs/T = {2 * df:g} Hz"
+        )
+    return bins
+
+
+def _taper_rows(t: int, fs: float, band):
+    """(bins, (2K, T) Hann-weighted cosine then sine rows, per-bin weights).
+
+    The weights scale the bins' power so that a sinusoid at the band's centre has the
+    paper's energy ``T A^2 / 2`` (mean over its phase): exactly the paper's for a centre
+    on a bin."""
+    bins = _taper_bins(t, fs, band)
+    n = np.arange(t)
+    taper = 0.5 - 0.5 * np.cos(2.0 * np.pi * n / t)  # periodic Hann
+    phase = 2.0 * np.pi * np.outer(bins, n) / t
+    rows = np.vstack([np.cos(phase), -np.sin(phase)]) * taper
+    weights = _bin_weights(bins, t)
+    centre = np.pi * (band[0] + band[1]) * n / fs
+    probe = np.stack([np.cos(centre), np.sin(centre)])  # unit sinusoids, two phases
+    proj = rows @ probe.T  # (2K, 2)
+    k = bins.size
+    power = np.sum(weights[:, None] * (proj[:k] ** 2 + proj[k:] ** 2), axis=0).mean()
+    weights = weights * (t / 2.0) / power
+    return bins, rows, weights
+
+
+def tapered_band_energy(frames, *, fs: float, band=(1.5, 2.5), channel_order: str = "rgb"):
+    """Band energy of the Hann-tapered window: the paper's heatmap without its leakage.
+
+    Per pixel, ``c sum_k |sum_t w_t x_t e^{-i 2 pi k t / T}|^2`` over the rfft bins ``k``
+    whose main lobe lies inside the band (``f_low <= (k - 1) fs / T`` and
+    ``(k + 1) fs / T <= f_high``; at T = 60 and 30 Hz the band (1.5, 2.5) Hz keeps the
+    2 Hz bin), ``w`` the periodic Hann taper of the window, ``c`` such that a sinusoid at
+    the band's centre has the paper's energy ``T A^2 / 2``.  The rectangular window of
+    eqs. 1-2 leaks motion outside the band into it through sidelobes that fall as ``1/f``
+    (and the leak changes with the motion's phase in each window); the taper's fall as
+    ``1/f^3``.  Measured in the simulator (docs/energy.md), a 50-um heartbeat at 1.2 Hz
+    makes the paper's E vary 12 % from window to window and this one 0.7 %.  The price:
+    white noise counts 1.5 times (the taper's noise bandwidth), and a motor off the bin
+    loses less than with the paper's window but still some (5 % at 0.1 Hz off a 0.5-Hz
+    bin spacing, against 12 %); :func:`vibration_energy` ``method="tracked"`` follows it.
+
+    Parameters
+    ----------
+    frames : (T, H, W) or (T, H, W, 3) array_like
+        Frames over time, any real dtype, at a uniform rate.
+    fs : float
+        Frame rate in Hz.
+    band : (2,) tuple of float
+        ``(f_low, f_high)`` in Hz; at least two bins (``2 fs / T``) wide.
+    channel_order : {"rgb", "bgr"}
+
+    Returns
+    -------
+    heatmap : (H, W) ndarray of float64
+
+    Raises
+    ------
+    InputError
+        Everything :func:`bandpass_energy` refuses, and a band narrower than the taper's
+        main lobe (with the window length that would fit).
+    """
+    fs = validate_fs(fs)
+    band = validate_band(band, fs=fs)
+    x = _as_frames(frames, channel_order=channel_order)
+    t, h, w = x.shape
+    bins, rows, weights = _taper_rows(t, fs, band)
+    x2d = x.reshape(t, h * w)
+    if bins.min() < 2:
+        # the Hann taper has DC weight in bins 0 and 1: remove each pixel's mean first
+        x2d = x2d - x2d.mean(axis=0, dtype=np.float64)
+    with np.errstate(invalid="ignore", over="ignore"):
+        proj = _project(x2d, rows)  # rows of bins >= 2 sum to zero: offsets cancel
+    k = bins.size
+    heat = np.zeros(h * w)
+    for i in range(k):
+        heat += weights[i] * (proj[i] ** 2 + proj[k + i] ** 2)
+    return _check_finite(heat.reshape(h, w), x)
+
+
+def _taper_noise_terms(t: int, fs: float, band) -> tuple[float, float]:
+    """``(gain, floor)`` of the tapered energy's variance ``4 s2 (gain e + floor s2)`` under
+    white noise of variance ``s2``: the energy is the quadratic form ``x^T Q x``; its
+    noise-only part has variance ``2 s2^2 tr(Q^2)`` and its signal-noise cross term at most
+    ``4 s2 rho(Q) e`` (``rho`` the largest eigenvalue).  For the paper's rectangular
+    window both are 1 per bin, giving its ``4 s2 (e + K s2)``.  The per-bin weights
+    carry the normalisation to the band's centre."""
+    _bins, rows, weights = _taper_rows(t, fs, band)
+    wrows = rows * np.sqrt(np.concatenate([weights, weights]))[:, None]
+    q = wrows.T @ wrows
+    return float(np.linalg.eigvalsh(q)[-1]), float(np.sum(q * q) / 2.0)
+
+
 def vibration_energy(
     frames,
     *,
@@ -542,7 +649,9 @@ def vibration_energy(
     method : {"tracked", "lockin", "paper"}
         ``"paper"`` is :func:`bandpass_energy` + :func:`energy_metric` unchanged.
         ``"tracked"`` estimates the frequency from the frames and fits a sinusoid per
-        pixel; ``"lockin"`` demodulates each pixel at the motor phase of ``reference``.
+        pixel; ``"lockin"`` demodulates each pixel at the motor phase of ``reference``;
+        ``"tapered"`` is the paper's band energy of the Hann-tapered window
+        (:func:`tapered_band_energy`: far less leakage of motion outside the band).
     reference : (t, angle_deg) pair of (N,) arrays or (N, 2) array, optional
         The motor readback (:meth:`Vibrator.readback`), on the clock of ``timestamps``.
         Required by ``lockin``, refused by ``tracked``; with ``paper`` it only serves
@@ -680,7 +789,7 @@ def vibration_energy(
     else:
         phase = 0.0
         f_vib = frequency_hz or estimate_frequency(xs, t_rel, (lo, hi))
-    if method != "paper" and nuisance:
+    if method in ("tracked", "lockin") and nuisance:
         # alternate once: the nuisance frequency on what the vibration leaves, then the
         # vibration frequency (tracked) on what the nuisance and the trend leave
         for _ in range(2):
@@ -747,6 +856,11 @@ def _one_frequency_fit(x, x2d, xv, r, method, debias, fs, band, inclusive):
     t, h, w = x.shape
     gram = r @ r.T
     coef_v, s2 = _residual_variance(xv, r, gram)
+    if method == "tapered":
+        heat = tapered_band_energy(x, fs=fs, band=band)
+        e_v = tapered_band_energy(xv.reshape(t, 1, -1), fs=fs, band=band).ravel()
+        gain, floor = _taper_noise_terms(t, fs, band)
+        return heat, 4.0 * s2 * (gain * e_v + floor * s2)
     if method == "paper":
         bins = band_bins(t, fs, band, inclusive=inclusive)
         _check_bins(bins, t, fs, band, inclusive)
