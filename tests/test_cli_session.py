@@ -228,8 +228,8 @@ def test_sigkill_during_cli_recording_of_the_simulator(tmp_path):
     assert rep.energies_match is True  # every completed position is intact
 
 
-@pytest.mark.parametrize("metric", ["tracked", "lockin"])
-def test_live_energy_tracked_and_lockin_on_the_simulator(metric):
+@pytest.mark.parametrize("metric", ["tracked", "lockin", "tapered"])
+def test_live_energy_tracked_lockin_and_tapered_on_the_simulator(metric):
     from vibalign import vibration_energy
     from vibalign.cli._live import live_energy
     from vibalign.sim import SimWorld
@@ -255,6 +255,9 @@ def test_live_energy_tracked_and_lockin_on_the_simulator(metric):
     ref = again.vibrator.readback(start) if metric == "lockin" else None
     est = vibration_energy(frames, fs=30.0, timestamps=ts, method=metric, reference=ref)
     assert summary["last"] == pytest.approx(est.energy, rel=0.02)
+    if metric == "tapered":  # streamed exactly, and the final value on the same frames
+        assert summary["last"] == pytest.approx(est.energy, rel=1e-6)
+        assert summary["metric"] == pytest.approx(est.energy, rel=1e-6)
 
 
 def test_live_lockin_needs_a_vibrator():

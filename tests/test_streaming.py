@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from vibalign import ConfigError, InputError
-from vibalign.energy import StreamingEnergy, _streaming, bandpass_energy
+from vibalign.energy import StreamingEnergy, _streaming, bandpass_energy, tapered_band_energy
 
 
 def _frames(n, shape=(3, 4), *, fs=30.0, seed=0, dtype=np.float64, offset=500.0):
@@ -201,3 +201,31 @@ def test_bad_shape_and_frames():
     assert s.count == 0
     s.push(np.full((3, 4), np.finfo(np.float32).max, dtype=np.float32))  # huge is finite
     assert s.count == 1
+
+
+@pytest.mark.parametrize("kernels", KERNELS)
+@pytest.mark.parametrize(
+    ("window", "fs", "band"),
+    [(60, 30.0, (1.5, 2.5)), (120, 30.0, (1.5, 2.5)), (20, 10.0, (0.0, 1.6))],
+)
+def test_tapered_stream_equals_the_batch_tapered_energy(window, fs, band, kernels):
+    # (0, 1.6) Hz at 0.5-Hz bins keeps bin 1, whose neighbour is the mean (left out)
+    x = _frames(3 * window + 5, shape=(5, 6), fs=fs, dtype=np.float32, seed=2)
+    s = StreamingEnergy((5, 6), fs=fs, window=window, band=band, taper="hann", kernels=kernels)
+    for i, frame in enumerate(x):
+        s.push(frame)
+        if s.ready and (i % 5 == 0 or i == len(x) - 1):
+            ref = tapered_band_energy(
+                x[i + 1 - window : i + 1].astype(np.float64), fs=fs, band=band
+            )
+            assert _rel(s.heatmap, ref) <= 1e-9, i
+            assert s.metric == pytest.approx(float(ref.mean()), rel=1e-9)
+
+
+def test_tapered_stream_validation():
+    with pytest.raises(InputError, match="taper must be None or 'hann'"):
+        StreamingEnergy((3, 4), fs=30.0, window=60, taper="blackman")
+    with pytest.raises(InputError, match="give one or the other"):
+        StreamingEnergy((3, 4), fs=30.0, window=60, taper="hann", inclusive=True)
+    with pytest.raises(InputError, match="narrower than the tapered window's main lobe"):
+        StreamingEnergy((3, 4), fs=30.0, window=40, taper="hann")

@@ -97,8 +97,9 @@ def live_energy(
         Serve OpenIGTLink there (``"HOST:PORT"``, loopback when the host is left out): the
         heatmap (IMAGE, with the B-mode's geometry when the source knows it) and E_avg
         (STRING) at every update.
-    metric : {"paper", "tracked", "lockin"}
-        ``paper``: :class:`~vibalign.energy.StreamingEnergy`; ``tracked`` / ``lockin``:
+    metric : {"paper", "tracked", "lockin", "tapered"}
+        ``paper`` / ``tapered``: :class:`~vibalign.energy.StreamingEnergy` (``tapered``
+        with ``taper="hann"``); ``tracked`` / ``lockin``:
         :class:`~vibalign.energy.StreamingVibrationEnergy` (``lockin`` reads the motor
         readback of ``vibrator`` every metric update).
     vibrator : Vibrator, optional
@@ -125,8 +126,8 @@ def live_energy(
     band = validate_band(band)
     if max_frames is not None and int(max_frames) < 1:
         raise InputError(f"--frames must be at least 1, got {max_frames}")
-    if metric not in ("paper", "tracked", "lockin"):
-        raise InputError(f"--metric must be paper, tracked or lockin, got {metric!r}")
+    if metric not in ("paper", "tracked", "lockin", "tapered"):
+        raise InputError(f"--metric must be paper, tracked, lockin or tapered, got {metric!r}")
     if metric == "lockin" and vibrator is None:
         raise InputError(
             "--metric lockin live needs the vibrator's readback; use --metric tracked here"
@@ -140,7 +141,13 @@ def live_energy(
         print(f"vibalign: serving OpenIGTLink on {served}", file=sys.stderr)
     # a capture opened here crops the ROI itself; a given source is measured inside it
     metric_roi = roi if source is not None else None
-    settings = MeasureSettings(band=band, roi=metric_roi, noise_band=None, window=window)
+    settings = MeasureSettings(
+        band=band,
+        roi=metric_roi,
+        noise_band=None,
+        window=window,
+        metric="tapered" if metric == "tapered" else "paper",
+    )
     metrics: list[dict[str, Any]] = []
     status = Status.OK
     frames = 0
@@ -156,8 +163,9 @@ def live_energy(
         raise
     with src:
         fs = float(src.fs)
-        if metric == "paper":
-            stream = StreamingEnergy(src.frame_shape, fs=fs, window=window, band=band)
+        if metric in ("paper", "tapered"):
+            taper = "hann" if metric == "tapered" else None
+            stream = StreamingEnergy(src.frame_shape, fs=fs, window=window, band=band, taper=taper)
         else:
             from ..energy import StreamingVibrationEnergy
 
@@ -194,7 +202,7 @@ def live_energy(
                     print(f"vibalign: warning: {exc}", file=sys.stderr)
                     break
                 frame = batch.frames[0]
-                if metric == "paper":
+                if metric in ("paper", "tapered"):
                     stream.push(frame)
                 else:
                     ts = batch.timestamps
@@ -246,7 +254,7 @@ def live_energy(
         stats = dict(getattr(src, "stats", {}))
     energies = [m["energy"] for m in metrics]
     final = None
-    if len(recent) == window and metric == "paper":
+    if len(recent) == window and metric in ("paper", "tapered"):
         final = measure(FrameBatch(np.stack(recent), fs), settings).energy
     elif len(recent) == window:
         final = last  # the streaming tracked/lock-in value equals the batch one (1e-6)

@@ -19,6 +19,7 @@ from ._core import (
     validate_fs,
     validate_shape,
 )
+from ._vibration import _taper_rows
 
 # Pixels per block of a push: the block's float64 frame difference (256 kB) stays in the
 # L2 cache between its conversion and its use (measured at 480 x 640: 20480-61440 were
@@ -99,6 +100,13 @@ class StreamingEnergy:
         resync only bounds the worst case.
     channel_order : {"rgb", "bgr"}
         Channel order of colour frames ``(H, W, 3)``.
+    taper : {None, "hann"}
+        ``"hann"``: the heatmap is :func:`~vibalign.energy.tapered_band_energy` of the
+        window (``vibration_energy(method="tapered")``) instead of the paper's.  The
+        periodic Hann taper is three neighbouring DFT bins in frequency
+        (``X_w(k) = X(k) / 2 - (X(k-1) + X(k+1)) / 4``), so the sliding DFT keeps the bins
+        around each tapered bin and combines them, with the window's phase, when the
+        heatmap is read: exact, at about three times the state of one bin.
     kernels : {"auto", "numba", "numpy"}
         Implementation of :meth:`push`: ``"numba"`` a compiled single pass over the pixels
         (needs ``vibalign[fast]``; compiled once per frame dtype and cached on disk),
@@ -124,6 +132,7 @@ class StreamingEnergy:
         inclusive: bool = False,
         resync_every: int | None = None,
         channel_order: str = "rgb",
+        taper: str | None = None,
         kernels: str = "auto",
     ) -> None:
         h, w = validate_shape(shape)
@@ -137,8 +146,23 @@ class StreamingEnergy:
         self.inclusive = bool(inclusive)
         self.shape = (h, w)
         self.channel_order = channel_order
-        bins = band_bins(self.window, self.fs, self.band, inclusive=self.inclusive)
-        _check_bins(bins, self.window, self.fs, self.band, self.inclusive)
+        if taper not in (None, "hann"):
+            raise InputError(f"taper must be None or 'hann', got {taper!r}")
+        if taper is not None and self.inclusive:
+            raise InputError(
+                "inclusive is the paper's band-edge rule; taper='hann' keeps the bins whose "
+                "main lobe fits the band: give one or the other"
+            )
+        self.taper = taper
+        if taper is None:
+            bins = band_bins(self.window, self.fs, self.band, inclusive=self.inclusive)
+            _check_bins(bins, self.window, self.fs, self.band, self.inclusive)
+        else:
+            tbins, _rows, self._taper_weights = _taper_rows(self.window, self.fs, self.band)
+            bins = np.unique(np.concatenate([tbins - 1, tbins, tbins + 1]))
+            # where bins k-1, k, k+1 of each tapered bin k sit in the state
+            self._taper_index = np.searchsorted(bins, np.stack([tbins - 1, tbins, tbins + 1]))
+            self._taper_bins = tbins
         if resync_every is None:
             resync_every = 10 * self.window
         if int(resync_every) != resync_every or resync_every < 1:
@@ -279,10 +303,33 @@ class StreamingEnergy:
                 "push more (check .ready) before reading the heatmap"
             )
 
+    def _tapered_heat(self) -> np.ndarray:
+        # the window's own coefficients X_k = Y_k e^{i 2 pi k s / N} (s: its first frame),
+        # the mean's (bin 0) left out as tapered_band_energy removes it
+        n = self.window
+        phase = 2.0 * np.pi * ((self._bins * self.start) % n) / n
+        c, s = np.cos(phase), np.sin(phase)
+        heat = np.zeros(self._re.shape[1])
+        for j, weight in enumerate(self._taper_weights):
+            xr = np.zeros_like(heat)
+            xi = np.zeros_like(heat)
+            for idx, gain in zip(self._taper_index[:, j], (-0.25, 0.5, -0.25), strict=True):
+                if self._bins[idx] == 0:
+                    continue
+                re, im = self._re[idx], self._im[idx]
+                xr += gain * (c[idx] * re - s[idx] * im)
+                xi += gain * (s[idx] * re + c[idx] * im)
+            heat += weight * (xr * xr + xi * xi)
+        return heat
+
     @property
     def heatmap(self) -> np.ndarray:
         """(H, W) ndarray of float64: band energy of the last ``window`` frames."""
         self._require_ready()
+        if self._heat is None and self.taper is not None:
+            heat = self._tapered_heat().reshape(self.shape)
+            heat.flags.writeable = False
+            self._heat = heat
         if self._heat is None:
             heat = np.zeros(self._re.shape[1])
             tmp = np.empty_like(heat)
@@ -299,8 +346,8 @@ class StreamingEnergy:
     def metric(self) -> float:
         """E_avg (eq. 3) of the current heatmap (computed without forming it)."""
         self._require_ready()
-        if self._heat is not None:
-            return float(self._heat.mean())
+        if self._heat is not None or self.taper is not None:
+            return float(self.heatmap.mean())
         total = 0.0
         for i, wk in enumerate(self._weights):
             re, im = self._re[i], self._im[i]
@@ -311,5 +358,6 @@ class StreamingEnergy:
     def __repr__(self) -> str:
         return (
             f"StreamingEnergy(shape={self.shape}, fs={self.fs:g}, window={self.window}, "
-            f"band={self.band}, kernels={self.kernels!r}, count={self.count})"
+            f"band={self.band}, taper={self.taper!r}, kernels={self.kernels!r}, "
+            f"count={self.count})"
         )

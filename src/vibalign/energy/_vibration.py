@@ -519,7 +519,7 @@ def _taper_bins(t: int, fs: float, band) -> np.ndarray:
     tol = 1e-9 * df
     bins = k[((k - 1) * df >= lo - tol) & ((k + 1) * df <= hi + tol)]
     if bins.size == 0:
-        need = int(math.ceil(2.0 * fs / (hi - lo) - 1e-9))
+        need = math.ceil(2.0 * fs / (hi - lo) - 1e-9)
         raise InputError(
             f"band ({lo:g}, {hi:g}) Hz is narrower than the tapered window's main lobe "
             f"(3 bins of fs/T = {df:g} Hz): use at least {need} frames or widen the band "

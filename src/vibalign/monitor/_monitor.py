@@ -489,7 +489,11 @@ class Monitor:
             self._t0 = w.clock()
             self._wall0, self._pace_from = time.monotonic(), 0
             self._energy = StreamingEnergy(
-                source.frame_shape, fs=source.fs, window=cfg.window_frames, band=cfg.band
+                source.frame_shape,
+                fs=source.fs,
+                window=cfg.window_frames,
+                band=cfg.band,
+                taper="hann" if cfg.metric == "tapered" else None,
             )
             self._ring: deque = deque(maxlen=cfg.window_frames)
             self._since_record = 0

@@ -107,13 +107,14 @@ def create_node(
             self.fs = float(p["fs"])
             self.limits = SafetyLimits(**{k: p[k] for k in SafetyLimits.model_fields})
             self.metric = str(p["metric"])
-            if self.metric not in ("paper", "tracked"):
+            if self.metric not in ("paper", "tracked", "tapered"):
                 raise ConfigError(
-                    f"metric must be 'paper' or 'tracked' in the ROS node, got {self.metric!r} "
-                    "(lockin needs a vibrator readback, which the ROS vibrator does not give)"
+                    "metric must be 'paper', 'tracked' or 'tapered' in the ROS node, got "
+                    f"{self.metric!r} (lockin needs a vibrator readback, which the ROS "
+                    "vibrator does not give)"
                 )
             # fail at start-up, not at the first frame, on a band the window cannot resolve
-            StreamingEnergy((1, 1), fs=self.fs, window=self.window, band=self.band)
+            _stream((1, 1), self.fs, self.window, self.band, self.metric)
             self.config = self._config()
             # One group each: images run one at a time, in the order they arrived (a
             # reentrant group lets two callbacks feed a window out of order), while the
@@ -256,7 +257,8 @@ def _stream(shape, fs, window, band, metric):
 
     if metric == "tracked":
         return StreamingVibrationEnergy(shape, fs=fs, window=window, band=band)
-    return StreamingEnergy(shape, fs=fs, window=window, band=band)
+    taper = "hann" if metric == "tapered" else None
+    return StreamingEnergy(shape, fs=fs, window=window, band=band, taper=taper)
 
 
 def _metric(heat, roi) -> float:
