@@ -20,7 +20,7 @@ from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
 from vibalign import Pose
-from vibalign.energy import bandpass_energy, energy_metric
+from vibalign.energy import bandpass_energy, energy_metric, tapered_band_energy
 from vibalign.hardware.ros import (
     array_to_image,
     create_node,
@@ -103,8 +103,10 @@ def test_pose_message_roundtrip(ros_context):
 
 
 # -- live energy and heatmap topics --------------------------------------------------------
-def test_energy_and_heatmap_topics_carry_the_right_values(spinner, topic_prefix):
-    fs, window, n = 20.0, 20, 32
+@pytest.mark.parametrize(("metric", "window", "n"), [("paper", 20, 32), ("tapered", 40, 52)])
+def test_energy_and_heatmap_topics_carry_the_right_values(spinner, topic_prefix, metric, window, n):
+    fs = 20.0
+    energy = bandpass_energy if metric == "paper" else tapered_band_energy
     node = spinner.add(
         create_node(
             "vibalign_energy_test",
@@ -115,6 +117,7 @@ def test_energy_and_heatmap_topics_carry_the_right_values(spinner, topic_prefix)
                 band=[1.5, 2.5],
                 roi=[1, 2, 6, 5],
                 image_reliable=True,
+                metric=metric,
             ),
         )
     )
@@ -147,18 +150,16 @@ def test_energy_and_heatmap_topics_carry_the_right_values(spinner, topic_prefix)
     assert len(energies) == n - window + 1  # one per frame from the window-th on
     x = frames.astype(np.float64)
     expected = [
-        energy_metric(
-            bandpass_energy(x[i - window + 1 : i + 1], fs=fs, band=(1.5, 2.5)), roi=(1, 2, 6, 5)
-        )
+        energy_metric(energy(x[i - window + 1 : i + 1], fs=fs, band=(1.5, 2.5)), roi=(1, 2, 6, 5))
         for i in range(window - 1, n)
     ]
     np.testing.assert_allclose(energies, expected, rtol=1e-9)
     last = heatmaps[-1]
     assert (last.height, last.width, last.encoding) == (10, 12, "32FC1")
     np.testing.assert_allclose(
-        image_to_array(last), bandpass_energy(x[-window:], fs=fs, band=(1.5, 2.5)), rtol=1e-6
+        image_to_array(last), energy(x[-window:], fs=fs, band=(1.5, 2.5)), rtol=1e-6
     )
-    assert last.header.stamp.sec == 101  # the stamp of the frame it ends with
+    assert last.header.stamp.sec == 100 + (n - 1) // int(fs)  # the stamp of the frame it ends with
 
 
 # -- restoration through the ROS robot adapter ----------------------------------------------
