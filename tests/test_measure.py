@@ -121,7 +121,7 @@ def marked(monkeypatch):
     import vibalign.energy._measure as m
 
     orig = m._energy
-    monkeypatch.setattr(m, "_energy", lambda heat, s: orig(heat, s) + MARK)
+    monkeypatch.setattr(m, "_energy", lambda heat, s, *mask: orig(heat, s, *mask) + MARK)
 
 
 def _all_marked(values) -> bool:
@@ -261,6 +261,95 @@ def test_restore_under_a_robust_metric_records_and_replays_bit_for_bit(tmp_path,
         assert sf.config["metric"] == metric
         if metric == "lockin":
             assert all(sf.reference(i) is not None for i in range(sf.n_acquisitions))
+    r = replay_session(p)
+    assert r.energies_match is True, r.energy_differences
+    assert r.decisions_match is True, r.decision_differences
+
+
+# -- the shaft region -----------------------------------------------------------------------
+
+
+def _line_heatmap(shape=(60, 80), *, peak=50.0, floor=1.0, seed=0):
+    """A floor of random energies plus a bright band along a 30-deg line."""
+    rng = np.random.default_rng(seed)
+    h, w = shape
+    rr, cc = np.mgrid[0:h, 0:w]
+    a = math.radians(30.0)
+    perp = -(cc - 10) * math.sin(a) + (rr - 12) * math.cos(a)
+    along = (cc - 10) * math.cos(a) + (rr - 12) * math.sin(a)
+    band = np.exp(-0.5 * (perp / 2.0) ** 2) * ((along > 0) & (along < 50))
+    return floor * rng.exponential(size=shape) + peak * band, perp, along
+
+
+def test_region_mask_covers_the_located_segment_and_its_ends():
+    from vibalign.energy import locate_needle
+
+    heat, perp, along = _line_heatmap()
+    est = locate_needle(heat)
+    mask = est.region_mask(heat.shape, half_width_px=4.0)
+    assert mask.dtype == bool and mask.shape == heat.shape
+    # on the shaft, inside the band: kept; far off it: not
+    assert mask[(np.abs(perp) < 2) & (along > 5) & (along < 45)].mean() > 0.97
+    assert not mask[np.abs(perp) > 6].any()
+    assert mask[(np.abs(perp) < 2) & (along > 48) & (along < 55)].mean() > 0.9  # beyond the tip
+    with pytest.raises(InputError, match="half_width_px must be > 0"):
+        est.region_mask(heat.shape, half_width_px=0.0)
+
+
+def test_measure_in_the_shaft_region_keeps_the_contrast_a_diffuse_floor_hides():
+    from vibalign.energy import measure_heatmap, shaft_region
+
+    s = MeasureSettings(region="shaft", region_px=4.0)
+    energies = {"image": [], "region": []}
+    for peak in (50.0, 10.0):  # "aligned" and "misaligned": the band dims, the floor stays
+        heat, _perp, _along = _line_heatmap(peak=peak, floor=5.0)
+        mask = shaft_region(heat, s)
+        energies["image"].append(float(heat.mean()))
+        energies["region"].append(float(heat[mask].mean()))
+        got = measure_heatmap(heat, s, fs=30.0, n_frames=60).energy
+        assert got == energies["region"][-1]
+        whole = measure_heatmap(heat, MeasureSettings(), fs=30.0, n_frames=60).energy
+        assert whole == pytest.approx(energies["image"][-1])
+    fall = {k: v[1] / v[0] for k, v in energies.items()}
+    assert fall["region"] < 0.5 < fall["image"]
+
+
+def test_region_settings_validate_round_trip_and_size_from_the_restore_config():
+    from vibalign.control import measure_settings
+
+    s = MeasureSettings(region="shaft", region_px=6.5, metric="tapered")
+    assert MeasureSettings.from_config(s.to_config()) == s
+    assert "region" not in MeasureSettings().to_config()  # older sessions read unchanged
+    with pytest.raises(InputError, match="region must be None or 'shaft'"):
+        MeasureSettings(region="tip")
+    with pytest.raises(InputError, match="needs region_px > 0"):
+        MeasureSettings(region="shaft")
+    with pytest.raises(InputError, match="trim and region 'shaft' exclude each other"):
+        MeasureSettings(region="shaft", region_px=3.0, trim=0.01)
+    cfg = RestoreConfig(region="shaft", region_mm=2.0, pixel_mm=0.25)
+    assert measure_settings(cfg).region_px == pytest.approx(8.0)
+    assert MeasureSettings.from_config(cfg.to_dict()).region_px == pytest.approx(8.0)
+    with pytest.raises(InputError, match="region 'shaft' needs the image's pixel size"):
+        measure_settings(RestoreConfig(region="shaft"))
+
+
+def test_restore_in_the_shaft_region_converges_and_replays_bit_for_bit(tmp_path):
+    from vibalign.hardware._worlds import sim_world
+
+    p = tmp_path / "region.h5"
+    with sim_world(seed=3, preset="small") as w:
+        cfg = RestoreConfig(
+            axis="translation",
+            region="shaft",
+            pixel_mm=float(w.sim.imaging.pixel_mm[1]),
+            settle_s=0.0,
+            max_iterations=8,
+        )
+        w.sim.misalign(offset_mm=1.5)
+        with H5SessionWriter(p, fsync=False) as sink:
+            s = restore(w.robot, w.source, w.vibrator, cfg, sinks=[sink], **w.restore_kwargs())
+        assert abs(w.truth()["offset_mm"]) < 0.4
+    assert np.all(np.isfinite(s.energies))
     r = replay_session(p)
     assert r.energies_match is True, r.energy_differences
     assert r.decisions_match is True, r.decision_differences

@@ -100,6 +100,15 @@ NormaliseOption = Annotated[
     ),
 ]
 
+RegionOption = Annotated[
+    str | None,
+    typer.Option(
+        "--region",
+        help="Where E is averaged: the whole image (default) or 'shaft' (within 2 mm of the "
+        "shaft located in each window's heatmap; keeps E's fall under tissue motion).",
+    ),
+]
+
 SimKernelsOption = Annotated[
     str | None,
     typer.Option(

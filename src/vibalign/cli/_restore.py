@@ -14,6 +14,7 @@ import typer
 from ._common import (
     MotionOption,
     NormaliseOption,
+    RegionOption,
     SimKernelsOption,
     echo_json,
     fail,
@@ -457,6 +458,7 @@ def register(app: typer.Typer) -> None:
                 "--metric", help="Energy measured: paper (default), tracked, lockin or tapered."
             ),
         ] = "paper",
+        region: RegionOption = None,
         sim_kernels: SimKernelsOption = None,
     ) -> None:
         """The paper's protocol (1-3 mm, 2.5-12.5°, both signs) in simulation."""
@@ -476,6 +478,7 @@ def register(app: typer.Typer) -> None:
             geometry=geometry,
             scheduler=scheduler,
             metric=metric,
+            region=region,
         )
         if json_out:
             echo_json(result["summary"])

@@ -126,6 +126,7 @@ def reference_configs(
     scheduler: str | None = None,
     metric: str = "paper",
     pool: TaskPool | None = None,
+    region: str | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Calibrate each axis once on a reference world (its own tissue seed).
 
@@ -136,7 +137,7 @@ def reference_configs(
     The axes are independent tasks: ``workers``/``scheduler`` run them side by side
     (see :func:`map_tasks`; or ``pool``, workers kept for the trials that follow), with
     the same result.  ``metric`` is the energy every window is measured with
-    (``RestoreConfig.metric``).
+    (``RestoreConfig.metric``), ``region`` where it is averaged (``RestoreConfig.region``).
     """
     _check_geometry(geometry)
     todo = [axis.value for axis in Axis if axis.value in axes]
@@ -149,6 +150,7 @@ def reference_configs(
         [seed] * n,
         [geometry] * n,
         [metric] * n,
+        [region] * n,
         workers=max(1, min(workers, n)),
         scheduler=scheduler,
         pool=pool,
@@ -157,7 +159,13 @@ def reference_configs(
 
 
 def _reference_axis(
-    axis: str, preset: str, strategy: str, seed: int, geometry: str, metric: str = "paper"
+    axis: str,
+    preset: str,
+    strategy: str,
+    seed: int,
+    geometry: str,
+    metric: str = "paper",
+    region: str | None = None,
 ) -> dict[str, Any]:
     """One axis of :func:`reference_configs` (top-level so that workers can run it)."""
     from ..hardware._worlds import sim_world
@@ -165,7 +173,9 @@ def _reference_axis(
 
     axis = Axis(axis)
     w = sim_world(seed=seed, preset=preset, **_placement(geometry, 5.0, preset))
-    base = RestoreConfig(axis=axis, metric=metric)
+    base = RestoreConfig(axis=axis, metric=metric, region=region)
+    if region is not None:
+        base = base.replace(pixel_mm=float(w.sim.imaging.pixel_mm[1]))
     cal = calibrate(w.robot, w.source, w.vibrator, axis=axis, config=base)
     cfg = cal.config.replace(e_max=None, strategy=strategy)
     return {"config": cfg.to_dict(), "calibration": cal.summary()}
@@ -310,12 +320,14 @@ def run_paper_benchmark(
     geometry: str = "inplane",
     scheduler: str | None = None,
     metric: str = "paper",
+    region: str | None = None,
 ) -> dict[str, Any]:
     """Run the protocol; write ``out`` (JSON) and a box plot next to it.
 
     ``geometry`` places the needles (see :func:`trial_specs`); ``scheduler`` runs the
     trials on Dask instead of ``workers`` local processes (see :func:`map_tasks`);
-    ``metric`` is the energy measured (``RestoreConfig.metric``: paper, tracked, lockin).
+    ``metric`` is the energy measured (``RestoreConfig.metric``: paper, tracked, lockin,
+    tapered), ``region`` where it is averaged (``RestoreConfig.region``: None or shaft).
 
     Returns
     -------
@@ -339,6 +351,7 @@ def run_paper_benchmark(
             geometry=geometry,
             metric=metric,
             pool=pool,
+            region=region,
         )
         if log:
             where = f"Dask {scheduler}" if scheduler else f"{workers} worker(s)"
@@ -352,6 +365,7 @@ def run_paper_benchmark(
         **summarize(results, trials),
         "strategy": strategy,
         "metric": metric,
+        "region": region,
         "preset": preset,
         "geometry": geometry,
         "paper": PAPER_FIGURES,

@@ -253,7 +253,15 @@ class RestoreConfig(Settings):
         Axis "both": lateral pixel size (mm) of the image, to place the imaged shaft
         (from :func:`~vibalign.energy.locate_needle`) along the probe's array; the
         simulator fills it in.  ``None``: the shaft is unknown and the model takes the
-        image's full width.
+        image's full width.  Also sizes the ``region`` (square pixels assumed).
+    region : {None, "shaft"}
+        Where E is averaged (:class:`vibalign.energy.MeasureSettings`): ``None`` the whole
+        image (or ``roi``), the paper's E_avg; ``"shaft"`` the pixels within
+        ``region_mm`` of the shaft located in each window's own heatmap.  Under tissue
+        motion the whole image's mean is nearly flat across poses while the shaft's
+        region keeps its fall (measured in docs/results.md); needs ``pixel_mm``.
+    region_mm : float
+        Half width (mm) of the ``"shaft"`` region.
     profile_cv : float
         Axis "both": relative standard deviation of the energy of one lateral bin of the
         shaft's profile (a few hundred pixels of speckle and the landscape's bumps);
@@ -325,6 +333,8 @@ class RestoreConfig(Settings):
     shaft_tolerance: _Positive | None = None
     rotation_prior_sd: _Positive | None = 10.0
     pixel_mm: _Positive | None = None
+    region: Literal["shaft"] | None = None
+    region_mm: _Positive = 2.0
     profile_cv: _Positive = 0.18
     combined_model: Literal["profile", "ridge"] = "profile"
     limits: Annotated[SafetyLimits, Field(strict=False)] = Field(default_factory=SafetyLimits)
@@ -353,10 +363,12 @@ class RestoreConfig(Settings):
 
     @model_validator(mode="after")
     def _within_limits(self) -> RestoreConfig:
-        if self.motion is not None and self.metric == "paper":
+        if self.motion is not None and self.metric in ("paper", "tapered"):
             raise ConfigError(
-                "motion: needs metric 'tracked' or 'lockin' (the paper metric is eqs. 1-2 as is)"
+                f"motion: needs metric 'tracked' or 'lockin' (metric {self.metric!r} takes none)"
             )
+        if self.region is not None and self.trim:
+            raise ConfigError("region: 'shaft' and trim exclude each other; give one")
         if self.motion == "displacement" and self.metric != "lockin":
             raise ConfigError("motion: 'displacement' needs metric 'lockin' (the motor readback)")
         if self.normalise_amplitude and self.metric != "lockin":

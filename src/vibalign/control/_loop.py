@@ -32,6 +32,7 @@ from ..energy import (
     bandpass_energy,
     energy_metric,
     measure,
+    shaft_region,
     validate_band,
 )
 from ..session import Acquisition, Session
@@ -61,7 +62,17 @@ def axis_position(pose: Pose, start: Pose, axis: Axis | str) -> float:
 
 def measure_settings(config: RestoreConfig) -> MeasureSettings:
     """The measurement a restoration (and its calibration) makes of every window."""
+    region_px = 0.0
+    if config.region is not None:
+        if config.pixel_mm is None:
+            raise InputError(
+                "region 'shaft' needs the image's pixel size: set pixel_mm (mm per pixel; "
+                "--pixel-mm on the command line)"
+            )
+        region_px = config.region_mm / config.pixel_mm
     return MeasureSettings(
+        region=config.region,
+        region_px=region_px,
         band=config.band,
         roi=config.roi,
         trim=config.trim,
@@ -75,7 +86,7 @@ def measure_settings(config: RestoreConfig) -> MeasureSettings:
 
 
 def split_window_spread(
-    frames, *, fs: float, band=(1.5, 2.5), roi=None, trim: float = 0.0
+    frames, *, fs: float, band=(1.5, 2.5), roi=None, trim: float = 0.0, mask=None
 ) -> float:
     """Standard deviation of a window's E_avg estimated from its two halves.
 
@@ -95,6 +106,9 @@ def split_window_spread(
     roi : (4,) tuple of int or None
     trim : float
         As for :func:`vibalign.energy.energy_metric`.
+    mask : (H, W) ndarray of bool, optional
+        The measurement's region (:func:`vibalign.energy.shaft_region`): the halves' E
+        is the mean over it instead.
 
     Returns
     -------
@@ -108,11 +122,11 @@ def split_window_spread(
     freqs = np.fft.rfftfreq(half, d=1.0 / fs) if half > 1 else np.array([])
     if not np.any((freqs > band[0]) & (freqs < band[1])):
         return math.nan
-    parts = [
-        2.0 * energy_metric(bandpass_energy(x[k * half : (k + 1) * half], fs=fs, band=band),
-                            roi=roi, trim=trim)
-        for k in (0, 1)
-    ]  # fmt: skip
+    heats = [bandpass_energy(x[k * half : (k + 1) * half], fs=fs, band=band) for k in (0, 1)]
+    if mask is not None:
+        parts = [2.0 * float(np.mean(h[mask])) for h in heats]
+    else:
+        parts = [2.0 * energy_metric(h, roi=roi, trim=trim) for h in heats]
     return 0.5 * abs(parts[0] - parts[1])
 
 
@@ -170,7 +184,12 @@ class _Controlled:
         # what the controller sees besides E: the off-band floor, the window's own
         # split-half spread and the elapsed time (recorded, so replay feeds them back)
         spread = split_window_spread(
-            batch.frames, fs=batch.fs, band=cfg.band, roi=cfg.roi, trim=cfg.trim
+            batch.frames,
+            fs=batch.fs,
+            band=cfg.band,
+            roi=cfg.roi,
+            trim=cfg.trim,
+            mask=shaft_region(m.heatmap, m.settings),
         )
         elapsed = float(self.clock() - self.t0)
         acq.extra["spread"] = spread
@@ -248,7 +267,12 @@ class _CombinedControlled(_Controlled):
         cfg, lim = self.config, self.config.limits
         deg = axis_position(acq.pose, self.start_pose, Axis.ROTATION)
         spread = split_window_spread(
-            batch.frames, fs=batch.fs, band=cfg.band, roi=cfg.roi, trim=cfg.trim
+            batch.frames,
+            fs=batch.fs,
+            band=cfg.band,
+            roi=cfg.roi,
+            trim=cfg.trim,
+            mask=shaft_region(m.heatmap, m.settings),
         )
         found, profile = shaft_view(m.heatmap, pixel_mm=cfg.pixel_mm)
         shaft = None if found is None else [found[0], found[1]]

@@ -18,7 +18,14 @@ from ._core import (
     validate_roi,
 )
 from ._locate import NeedleEstimate, locate_needle
-from ._measure import Measurement, MeasureSettings, measure, measure_heatmap, noise_floor
+from ._measure import (
+    Measurement,
+    MeasureSettings,
+    measure,
+    measure_heatmap,
+    noise_floor,
+    shaft_region,
+)
 from ._motion import (
     compensate_rigid_motion,
     correlation_length,
@@ -68,6 +75,7 @@ __all__ = [
     "noise_floor",
     "resample_uniform",
     "rigid_shifts",
+    "shaft_region",
     "tapered_band_energy",
     "to_grey",
     "validate_band",

@@ -174,6 +174,40 @@ class NeedleEstimate:
         (c0, r0), (c1, r1) = self.line_px
         return math.hypot(c1 - c0, r1 - r0)
 
+    def region_mask(
+        self, shape, *, half_width_px: float, extend_px: float | None = None
+    ) -> np.ndarray:
+        """The pixels within ``half_width_px`` of the shaft's segment, extended along it.
+
+        Parameters
+        ----------
+        shape : (2,) tuple of int
+            ``(H, W)`` of the image.
+        half_width_px : float
+            Distance from the line (pixels) a pixel may lie at.
+        extend_px : float, optional
+            How far the region goes beyond each end of the segment (default 2.5 half
+            widths: the tissue ahead of the tip and by the hub moves too).  A segment
+            shorter than four half widths is first lengthened to that about its middle.
+
+        Returns
+        -------
+        mask : (H, W) ndarray of bool
+        """
+        half = float(half_width_px)
+        if not (math.isfinite(half) and half > 0):
+            raise InputError(f"half_width_px must be > 0, got {half_width_px!r}")
+        ext = 2.5 * half if extend_px is None else float(extend_px)
+        h, w = (int(v) for v in shape)
+        dc, dr = self.direction_px
+        (c0, r0), (c1, r1) = self.line_px
+        mid_c, mid_r = 0.5 * (c0 + c1), 0.5 * (r0 + r1)
+        reach = 0.5 * max(self.length_px, 4.0 * half) + ext
+        rr, cc = np.mgrid[0:h, 0:w]
+        along = (cc - mid_c) * dc + (rr - mid_r) * dr
+        perp = -(cc - mid_c) * dr + (rr - mid_r) * dc
+        return (np.abs(perp) <= half) & (np.abs(along) <= reach)
+
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready values; ``*_mm`` keys only when the pixel size is known."""
         out: dict[str, Any] = {

@@ -18,9 +18,17 @@ import numpy as np
 from .._errors import InputError
 from .._types import FrameBatch
 from ._core import _project, bandpass_energy, energy_metric, validate_band
+from ._locate import locate_needle
 from ._vibration import AMPLITUDE_EXPONENT, METHODS, MOTIONS, vibration_energy
 
-__all__ = ["MeasureSettings", "Measurement", "measure", "measure_heatmap", "noise_floor"]
+__all__ = [
+    "MeasureSettings",
+    "Measurement",
+    "measure",
+    "measure_heatmap",
+    "noise_floor",
+    "shaft_region",
+]
 
 
 @dataclass(frozen=True)
@@ -54,6 +62,16 @@ class MeasureSettings:
     amplitude_exponent : float
         ``p`` of the normalisation (default :data:`~vibalign.energy.AMPLITUDE_EXPONENT`,
         measured; calibrate with :func:`~vibalign.energy.calibrate_amplitude_exponent`).
+    region : {None, "shaft"}
+        ``None``: E is the mean over the image (or ``roi``), the paper's E_avg.
+        ``"shaft"``: the mean over the pixels within ``region_px`` of the shaft that
+        :func:`~vibalign.energy.locate_needle` finds in the window's own heatmap (inside
+        ``roi``), and the noise floor over the same pixels.  Tissue motion (breathing)
+        adds energy over the whole image while the vibration's is concentrated along the
+        shaft, so the region keeps the fall of E with the misalignment that the whole
+        image's mean loses (docs/energy.md).
+    region_px : float
+        Half width (pixels) of the ``"shaft"`` region.
 
     Notes
     -----
@@ -70,8 +88,22 @@ class MeasureSettings:
     motion: str | None = None
     normalise: bool = False
     amplitude_exponent: float = AMPLITUDE_EXPONENT
+    region: str | None = None
+    region_px: float = 0.0
 
     def __post_init__(self) -> None:
+        if self.region not in (None, "shaft"):
+            raise InputError(f"region must be None or 'shaft', got {self.region!r}")
+        region_px = float(self.region_px)
+        if self.region is not None:
+            if not (math.isfinite(region_px) and region_px > 0):
+                raise InputError(
+                    f"region 'shaft' needs region_px > 0 (its half width in pixels), got "
+                    f"{self.region_px!r}"
+                )
+            if self.trim:
+                raise InputError("trim and region 'shaft' exclude each other: give one")
+        object.__setattr__(self, "region_px", region_px)
         if self.metric not in METHODS:
             raise InputError(f"metric must be one of {', '.join(METHODS)}, got {self.metric!r}")
         if self.motion not in MOTIONS:
@@ -125,6 +157,8 @@ class MeasureSettings:
             # a recording's settings say "normalise", a RestoreConfig "normalise_amplitude"
             normalise=config.get("normalise", config.get("normalise_amplitude", False)),
             amplitude_exponent=config.get("amplitude_exponent", defaults.amplitude_exponent),
+            region=config.get("region"),
+            region_px=_region_px(config),
         )
 
     def to_config(self) -> dict[str, Any]:
@@ -142,6 +176,9 @@ class MeasureSettings:
         if self.normalise:
             out["normalise"] = True
             out["amplitude_exponent"] = self.amplitude_exponent
+        if self.region is not None:
+            out["region"] = self.region
+            out["region_px"] = self.region_px
         if self.roi is not None:
             out["roi"] = list(self.roi)
         return out
@@ -209,8 +246,41 @@ def _heatmap(
     return est.heatmap, float(est.f_vib_hz), float(stderr)
 
 
-def _energy(heatmap: np.ndarray, settings: MeasureSettings) -> float:
-    return energy_metric(heatmap, roi=settings.roi, trim=settings.trim)
+def _region_px(config: Mapping[str, Any]) -> float:
+    """A configuration's region half width in pixels: ``region_px``, or a
+    ``RestoreConfig``'s ``region_mm`` over its ``pixel_mm``."""
+    if config.get("region_px") is not None:
+        return float(config["region_px"])
+    if config.get("region") and config.get("region_mm") and config.get("pixel_mm"):
+        return float(config["region_mm"]) / float(config["pixel_mm"])
+    return 0.0
+
+
+def shaft_region(heatmap: np.ndarray, settings: MeasureSettings) -> np.ndarray | None:
+    """The pixels E averages under ``settings.region`` (None: the image or its roi).
+
+    The shaft is located in this heatmap (inside ``settings.roi``), so every window
+    carries its own region and a replay finds the same one.
+    """
+    if settings.region is None:
+        return None
+    heat = np.asarray(heatmap, dtype=np.float64)
+    est = locate_needle(heat, roi=settings.roi)
+    mask = est.region_mask(heat.shape, half_width_px=settings.region_px)
+    if settings.roi is not None:
+        c, r, w, h = settings.roi
+        inside = np.zeros_like(mask)
+        inside[r : r + h, c : c + w] = True
+        mask &= inside
+    return mask
+
+
+def _energy(heatmap: np.ndarray, settings: MeasureSettings, mask=None) -> float:
+    if settings.region is None:
+        return energy_metric(heatmap, roi=settings.roi, trim=settings.trim)
+    if mask is None:
+        mask = shaft_region(heatmap, settings)
+    return float(np.mean(np.asarray(heatmap, dtype=np.float64)[mask]))
 
 
 def measure(
@@ -238,6 +308,9 @@ def measure(
         raise InputError("measure: batch must be a FrameBatch (frames and fs)")
     fs = float(batch.fs)
     heat, f_vib, stderr = _heatmap(batch, fs, settings, reference)
+    mask = shaft_region(heat, settings)
+    if mask is not None:
+        stderr = math.nan  # the estimate's standard error is of the whole image's mean
     floor = math.nan
     if settings.noise_band is not None:
         floor = noise_floor(
@@ -246,9 +319,10 @@ def measure(
             band=settings.band,
             noise_band=settings.noise_band,
             roi=settings.roi,
+            mask=mask,
         )
     return Measurement(
-        heat, _energy(heat, settings), floor, settings, fs, len(batch), f_vib, stderr
+        heat, _energy(heat, settings, mask), floor, settings, fs, len(batch), f_vib, stderr
     )
 
 
@@ -270,7 +344,9 @@ def measure_heatmap(
     return Measurement(heat, _energy(heat, settings), math.nan, settings, float(fs), int(n_frames))
 
 
-def noise_floor(frames, *, fs: float, band=(1.5, 2.5), noise_band=(3.0, 6.0), roi=None) -> float:
+def noise_floor(
+    frames, *, fs: float, band=(1.5, 2.5), noise_band=(3.0, 6.0), roi=None, mask=None
+) -> float:
     """Off-band noise floor of E_avg, scaled to the width of ``band``.
 
     The median over the out-of-band FFT bins (``noise_band``, open interval, below
@@ -287,6 +363,9 @@ def noise_floor(frames, *, fs: float, band=(1.5, 2.5), noise_band=(3.0, 6.0), ro
         Hz.
     roi : (4,) tuple of int or None
         ``(x, y, w, h)`` as for :func:`vibalign.energy.energy_metric`.
+    mask : (H, W) ndarray of bool, optional
+        Only these pixels (a measurement region, :func:`shaft_region`); ``roi`` is then
+        ignored.
 
     Returns
     -------
@@ -296,10 +375,13 @@ def noise_floor(frames, *, fs: float, band=(1.5, 2.5), noise_band=(3.0, 6.0), ro
     x = np.asarray(frames)
     if x.ndim != 3:
         raise InputError(f"noise_floor: frames must be (T, H, W), got shape {x.shape}")
-    if roi is not None:
-        c, r, w, h = roi
-        x = x[:, r : r + h, c : c + w]
-    x = x[:, ::2, ::2]  # a quarter of the pixels is plenty for a floor
+    if mask is not None:
+        x = x[:, np.asarray(mask, dtype=bool)][:, ::4]  # a quarter of the region's pixels
+    else:
+        if roi is not None:
+            c, r, w, h = roi
+            x = x[:, r : r + h, c : c + w]
+        x = x[:, ::2, ::2]  # a quarter of the pixels is plenty for a floor
     t = x.shape[0]
     freqs = np.fft.rfftfreq(t, d=1.0 / fs)
     n_in = int(np.count_nonzero((freqs > band[0]) & (freqs < band[1])))
