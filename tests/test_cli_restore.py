@@ -106,3 +106,23 @@ def test_dry_run_is_for_the_ur_and_reaches_its_adapter(monkeypatch):
     )  # fmt: skip
     assert seen == {"host": "ur.invalid", "dry_run": True}
     assert res.exit_code == 2 and "no controller at this address" in res.output
+
+
+def test_region_option_restores_on_the_simulator_and_bad_values_are_one_line(tmp_path):
+    res = invoke("restore", "--region", "tip")
+    assert res.exit_code == 2 and "region:" in res.output and "Traceback" not in res.output
+    cal = tmp_path / "cal.toml"
+    res = invoke(
+        "calibrate", "--preset", "small", "--offsets", "-2,-1,0,1,2", "--repeats", "2",
+        "--region", "shaft", "-o", str(cal), "--json",
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    cfg = RestoreConfig.from_toml(cal)
+    assert cfg.region == "shaft" and cfg.pixel_mm > 0  # the simulator's pixel size
+    res = invoke(
+        "restore", "--preset", "small", "--config", str(cal), "--offset-mm", "1.5",
+        "--seed", "3", "--json",
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert abs(out["truth_after"]["offset_mm"]) < 0.5

@@ -109,8 +109,11 @@ def register(app: typer.Typer) -> None:
         ] = None,
         pixel_mm: Annotated[
             float | None,
-            typer.Option("--pixel-mm", help="--axis both on a rig: lateral pixel size (mm)."),
+            typer.Option(
+                "--pixel-mm", help="--axis both or --region shaft on a rig: pixel size (mm)."
+            ),
         ] = None,
+        region: RegionOption = None,
         record: Annotated[
             Path | None, typer.Option("--record", help="Write the session (HDF5).")
         ] = None,
@@ -186,6 +189,8 @@ def register(app: typer.Typer) -> None:
             cfg = cfg.replace(motion=motion, normalise_amplitude=normalise)
         if pixel_mm is not None:
             cfg = cfg.replace(pixel_mm=pixel_mm)
+        if region:
+            cfg = cfg.replace(region=region)
         if world != "sim" and (offset_mm or rotation_deg):
             raise fail("--offset-mm / --rotation-deg only apply to --world sim")
         if dry_run and world != "ur":
@@ -292,6 +297,11 @@ def register(app: typer.Typer) -> None:
         ] = "paper",
         motion: MotionOption = None,
         normalise: NormaliseOption = False,
+        region: RegionOption = None,
+        pixel_mm: Annotated[
+            float | None,
+            typer.Option("--pixel-mm", help="--region shaft on a rig: pixel size (mm)."),
+        ] = None,
         robot_host: Annotated[str | None, typer.Option("--robot-host", help="UR: address.")] = None,
         capture: Annotated[str | None, typer.Option("--capture", help="UR: frame grabber.")] = None,
         vibrator: Annotated[str | None, typer.Option("--vibrator", help="UR: vibrator.")] = None,
@@ -311,12 +321,21 @@ def register(app: typer.Typer) -> None:
                     f"--offsets: expected numbers like -2,-1,0,1,2; got {offsets!r}"
                 ) from None
         # the settings checked before any device opens
-        base = RestoreConfig(axis=axis, metric=metric, motion=motion, normalise_amplitude=normalise)
+        base = RestoreConfig(
+            axis=axis,
+            metric=metric,
+            motion=motion,
+            normalise_amplitude=normalise,
+            region=region,
+            pixel_mm=pixel_mm,
+        )
         w = open_world(
             world, seed=seed, preset=preset, robot_host=robot_host, capture=capture,
             vibrator=vibrator,
         )  # fmt: skip
         with w:
+            if w.sim is not None and base.pixel_mm is None and (region or axis == "both"):
+                base = base.replace(pixel_mm=float(w.sim.imaging.pixel_mm[1]))
             result = calibrate(
                 w.robot,
                 w.source,
