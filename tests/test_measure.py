@@ -353,3 +353,37 @@ def test_restore_in_the_shaft_region_converges_and_replays_bit_for_bit(tmp_path)
     r = replay_session(p)
     assert r.energies_match is True, r.energy_differences
     assert r.decisions_match is True, r.decision_differences
+
+
+@pytest.mark.slow
+def test_shaft_region_restores_drawn_translations_under_tissue_motion():
+    # the realistic preset's disturbances (jitter, breathing, drift, heartbeat, -22 dB) on
+    # the small scene; a rate over drawn trials, calibrated on another tissue
+    from vibalign.control._report import run_case
+    from vibalign.hardware._worlds import sim_world
+    from vibalign.sim._config import PRESETS
+
+    nuisance = {**PRESETS["realistic"]["nuisance"], "noise_db": -22.0}
+    rng = np.random.default_rng(20261222)
+    trials = [
+        (int(rng.integers(1, 10**6)), float(rng.choice([-1, 1]) * rng.uniform(1.0, 3.0)))
+        for _ in range(8)
+    ]
+    w = sim_world(seed=99991, preset="small", **nuisance)
+    base = RestoreConfig(
+        axis="translation",
+        metric="tapered",
+        region="shaft",
+        pixel_mm=float(w.sim.imaging.pixel_mm[1]),
+    )
+    cfg = calibrate(w.robot, w.source, w.vibrator, axis="translation", config=base).config
+    errors = [
+        abs(
+            run_case(
+                "translation", off, seed=seed, preset="small", config=cfg.replace(e_max=None),
+                calibrate_first=False, keep_frames=False, overrides=nuisance,
+            ).final_error
+        )
+        for seed, off in trials
+    ]  # fmt: skip
+    assert sum(e <= 0.3 for e in errors) >= 7, errors
