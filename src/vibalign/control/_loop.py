@@ -130,6 +130,18 @@ def split_window_spread(
     return 0.5 * abs(parts[0] - parts[1])
 
 
+def _window_spread(batch, cfg: RestoreConfig, m: Measurement) -> float:
+    """The split-half spread of a window, over the pixels its E averages."""
+    return split_window_spread(
+        batch.frames,
+        fs=batch.fs,
+        band=cfg.band,
+        roi=cfg.roi,
+        trim=cfg.trim,
+        mask=shaft_region(m.heatmap, m.settings),
+    )
+
+
 def _safe_stop(robot) -> str:
     if robot is None:
         return ""
@@ -183,14 +195,7 @@ class _Controlled:
         cfg, axis = self.config, self.config.axis
         # what the controller sees besides E: the off-band floor, the window's own
         # split-half spread and the elapsed time (recorded, so replay feeds them back)
-        spread = split_window_spread(
-            batch.frames,
-            fs=batch.fs,
-            band=cfg.band,
-            roi=cfg.roi,
-            trim=cfg.trim,
-            mask=shaft_region(m.heatmap, m.settings),
-        )
+        spread = _window_spread(batch, cfg, m)
         elapsed = float(self.clock() - self.t0)
         acq.extra["spread"] = spread
         acq.extra["elapsed_s"] = elapsed
@@ -266,14 +271,7 @@ class _CombinedControlled(_Controlled):
             return self.pending
         cfg, lim = self.config, self.config.limits
         deg = axis_position(acq.pose, self.start_pose, Axis.ROTATION)
-        spread = split_window_spread(
-            batch.frames,
-            fs=batch.fs,
-            band=cfg.band,
-            roi=cfg.roi,
-            trim=cfg.trim,
-            mask=shaft_region(m.heatmap, m.settings),
-        )
+        spread = _window_spread(batch, cfg, m)
         found, profile = shaft_view(m.heatmap, pixel_mm=cfg.pixel_mm)
         shaft = None if found is None else [found[0], found[1]]
         profile = None if profile is None else [list(v) for v in profile]
