@@ -165,8 +165,8 @@ class RestoreConfig(Settings):
         ``paper`` (eqs. 1-2, the default), ``tracked`` (the motor's actual frequency, found
         in the frames), ``lockin`` (demodulated at the motor's phase from
         :meth:`Vibrator.readback`; needs a vibrator that reports its angle) or ``tapered``
-        (the paper's band energy of the Hann-tapered window, edges included: no leakage
-        from breathing or drift).  See docs/energy.md.
+        (the paper's band energy of the Hann-tapered window: far less leakage of motion
+        outside the band, e.g. a heartbeat).  See docs/energy.md.
     motion : {None, "rigid", "displacement"}
         Tissue-motion handling of the ``tracked``/``lockin`` energy
         (:func:`vibalign.energy.vibration_energy`): ``"displacement"`` (``lockin`` only)

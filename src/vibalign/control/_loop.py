@@ -32,7 +32,6 @@ from ..energy import (
     bandpass_energy,
     energy_metric,
     measure,
-    shaft_region,
     validate_band,
 )
 from ..session import Acquisition, Session
@@ -138,7 +137,7 @@ def _window_spread(batch, cfg: RestoreConfig, m: Measurement) -> float:
         band=cfg.band,
         roi=cfg.roi,
         trim=cfg.trim,
-        mask=shaft_region(m.heatmap, m.settings),
+        mask=m.region,
     )
 
 

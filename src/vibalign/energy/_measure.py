@@ -209,6 +209,9 @@ class Measurement:
     stderr : float
         Standard error of ``energy`` from the window itself (``tracked``/``lockin`` over
         the whole image without trim; ``nan`` otherwise).
+    region : (H, W) ndarray of bool or None
+        The pixels ``energy`` averages under ``settings.region`` (:func:`shaft_region`);
+        None for the whole image or its roi.
     """
 
     heatmap: np.ndarray = field(repr=False)
@@ -219,6 +222,7 @@ class Measurement:
     n_frames: int
     f_vib_hz: float = math.nan
     stderr: float = math.nan
+    region: np.ndarray | None = field(default=None, repr=False)
 
     def has_signal(self, snr: float) -> bool:
         """False when E_avg is within ``snr`` times a finite noise floor."""
@@ -322,7 +326,7 @@ def measure(
             mask=mask,
         )
     return Measurement(
-        heat, _energy(heat, settings, mask), floor, settings, fs, len(batch), f_vib, stderr
+        heat, _energy(heat, settings, mask), floor, settings, fs, len(batch), f_vib, stderr, mask
     )
 
 
@@ -341,7 +345,9 @@ def measure_heatmap(
         Frames the heatmap spans.
     """
     heat = np.asarray(heatmap)
-    return Measurement(heat, _energy(heat, settings), math.nan, settings, float(fs), int(n_frames))
+    mask = shaft_region(heat, settings)
+    energy = _energy(heat, settings, mask)
+    return Measurement(heat, energy, math.nan, settings, float(fs), int(n_frames), region=mask)
 
 
 def noise_floor(

@@ -162,7 +162,6 @@ class StreamingEnergy:
             bins = np.unique(np.concatenate([tbins - 1, tbins, tbins + 1]))
             # where bins k-1, k, k+1 of each tapered bin k sit in the state
             self._taper_index = np.searchsorted(bins, np.stack([tbins - 1, tbins, tbins + 1]))
-            self._taper_bins = tbins
         if resync_every is None:
             resync_every = 10 * self.window
         if int(resync_every) != resync_every or resync_every < 1:

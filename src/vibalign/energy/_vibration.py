@@ -28,6 +28,7 @@ not independent samples).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -563,7 +564,7 @@ def tapered_band_energy(frames, *, fs: float, band=(1.5, 2.5), channel_order: st
     makes the paper's E vary 12 % from window to window and this one 0.7 %.  The price:
     white noise counts 1.5 times (the taper's noise bandwidth), and a motor off the bin
     loses less than with the paper's window but still some (5 % at 0.1 Hz off a 0.5-Hz
-    bin spacing, against 12 %); :func:`vibration_energy` ``method="tracked"`` follows it.
+    bin spacing, against 10-13 %); :func:`vibration_energy` ``method="tracked"`` follows it.
 
     Parameters
     ----------
@@ -603,7 +604,8 @@ def tapered_band_energy(frames, *, fs: float, band=(1.5, 2.5), channel_order: st
     return _check_finite(heat.reshape(h, w), x)
 
 
-def _taper_noise_terms(t: int, fs: float, band) -> tuple[float, float]:
+@functools.lru_cache(maxsize=16)
+def _taper_noise_terms(t: int, fs: float, band: tuple[float, float]) -> tuple[float, float]:
     """``(gain, floor)`` of the tapered energy's variance ``4 s2 (gain e + floor s2)`` under
     white noise of variance ``s2``: the energy is the quadratic form ``x^T Q x``; its
     noise-only part has variance ``2 s2^2 tr(Q^2)`` and its signal-noise cross term at most
@@ -859,7 +861,7 @@ def _one_frequency_fit(x, x2d, xv, r, method, debias, fs, band, inclusive):
     if method == "tapered":
         heat = tapered_band_energy(x, fs=fs, band=band)
         e_v = tapered_band_energy(xv.reshape(t, 1, -1), fs=fs, band=band).ravel()
-        gain, floor = _taper_noise_terms(t, fs, band)
+        gain, floor = _taper_noise_terms(t, fs, tuple(band))
         return heat, 4.0 * s2 * (gain * e_v + floor * s2)
     if method == "paper":
         bins = band_bins(t, fs, band, inclusive=inclusive)
