@@ -530,6 +530,13 @@ def register(app: typer.Typer) -> None:
             str | None,
             typer.Option("--scheduler", help="Dask: 'local' or tcp://HOST:PORT (vibalign[dask])."),
         ] = None,
+        metric: Annotated[
+            str,
+            typer.Option(
+                "--metric", help="Energy measured: paper (default), tracked, lockin or tapered."
+            ),
+        ] = "paper",
+        region: RegionOption = None,
         sim_kernels: SimKernelsOption = None,
     ) -> None:
         """Unknown combined offsets (|d| <= 3 mm, |theta| <= 12.5 deg) in simulation."""
@@ -546,13 +553,19 @@ def register(app: typer.Typer) -> None:
             out=out,
             log=progress_log(json_out),
             scheduler=scheduler,
+            metric=metric,
+            region=region,
         )
         keys = ("translation", "rotation", "positions_mean", "trials", "baselines")
         summary = {k: result[k] for k in keys}
         if json_out:
             echo_json(summary)
             return
-        print(f"combined restoration (SIMULATION, preset {preset}, seed {seed})")
+        where = f", region {region}" if region else ""
+        print(
+            f"combined restoration (SIMULATION, preset {preset}, seed {seed}, "
+            f"metric {metric}{where})"
+        )
         rows = [("axis both", summary), *result["baselines"].items()]
         print(f"{'method':<12} {'mm mean/std/worst':>22} {'deg mean/std/worst':>22} positions")
         for name, s in rows:

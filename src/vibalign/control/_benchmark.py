@@ -420,16 +420,30 @@ def combined_specs(trials: int, *, seed: int = 0, preset: str = "default") -> li
     return specs
 
 
-def combined_configs(*, preset: str = "default", seed: int = 99_991) -> dict[str, Any]:
+def combined_configs(
+    *,
+    preset: str = "default",
+    seed: int = 99_991,
+    metric: str = "paper",
+    region: str | None = None,
+) -> dict[str, Any]:
     """The reference calibrations: axis "both" and the two single axes (the baselines),
-    each on the reference world, ``e_max`` left to the running maximum."""
+    each on the reference world, ``e_max`` left to the running maximum.  ``metric`` and
+    ``region`` are the measurement of every window (``RestoreConfig.metric`` and
+    ``.region``), for the combined method and the baselines alike."""
     from ..hardware._worlds import sim_world
     from ._calibrate import calibrate
 
-    out = reference_configs(preset=preset, strategy="flank", seed=seed)
+    out = reference_configs(
+        preset=preset, strategy="flank", seed=seed, metric=metric, region=region
+    )
     w = sim_world(seed=seed, preset=preset, **_placement("inplane", 5.0, preset))
-    cal = calibrate(w.robot, w.source, w.vibrator, axis="both", config=RestoreConfig(axis="both"))
-    cfg = cal.config.replace(e_max=None, pixel_mm=float(w.sim.imaging.pixel_mm[1]))
+    # the pixel size before the calibration: the shaft region is sized with it
+    base = RestoreConfig(
+        axis="both", metric=metric, region=region, pixel_mm=float(w.sim.imaging.pixel_mm[1])
+    )
+    cal = calibrate(w.robot, w.source, w.vibrator, axis="both", config=base)
+    cfg = cal.config.replace(e_max=None)
     out["both"] = {"config": cfg.to_dict(), "calibration": cal.summary()}
     return out
 
@@ -514,10 +528,15 @@ def run_combined_benchmark(
     out: str | Path | None = "benchmarks/results/combined.json",
     log: Callable[[str], None] | None = None,
     scheduler: str | None = None,
+    metric: str = "paper",
+    region: str | None = None,
 ) -> dict[str, Any]:
     """``vibalign benchmark combined``: restore drawn combined offsets with axis "both"
     and, on the same trials, the baselines (sequential translation-then-rotation with
-    the single-axis controller; alternating coordinate search).
+    the single-axis controller; alternating coordinate search).  ``metric`` and
+    ``region`` choose the measurement of every window, calibrations included
+    (``RestoreConfig.metric``: paper, tracked, lockin, tapered; ``.region``: None or
+    shaft).
 
     Returns
     -------
@@ -530,7 +549,8 @@ def run_combined_benchmark(
         raise InputError("workers: need at least 1")
     scheduler = check_scheduler(scheduler)
     t0 = time.perf_counter()
-    configs = {k: v["config"] for k, v in combined_configs(preset=preset).items()}
+    refs = combined_configs(preset=preset, metric=metric, region=region)
+    configs = {k: v["config"] for k, v in refs.items()}
     specs = combined_specs(trials, seed=seed, preset=preset)
     methods = COMBINED_METHODS if baselines else ("combined",)
     tasks = [(s, {"method": m, "configs": configs}) for m in methods for s in specs]
@@ -546,6 +566,8 @@ def run_combined_benchmark(
         "baselines": {m: _combined_stats(by[m]) for m in methods if m != "combined"},
         "preset": preset,
         "seed": seed,
+        "metric": metric,
+        "region": region,
         "simulated": True,
         "rows": rows,
         "configs": configs,
