@@ -3,6 +3,8 @@ decision, the closed loop on the simulator and the replay of a combined session.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -143,6 +145,49 @@ def test_replay_of_combined_session_detects_a_changed_decision(tmp_path):
             **w.restore_kwargs())  # fmt: skip
     other = replay_session(path, config=cfg.replace(probe_step=1.0))
     assert other.config_override and other.decision_differences
+
+
+def test_shaft_view_reads_a_window_without_a_line_along_the_earlier_shaft():
+    """A window far from the needle shows no line: its profile is read along the shaft
+    an earlier window located, so the model sees the bins at their floors."""
+    from vibalign.control._combined import shaft_view
+
+    rng = np.random.default_rng(3)
+    shape, pixel_mm = (160, 200), 0.2
+    rows, cols = np.indices(shape, dtype=float)
+    across = (rows - 40.0) - (cols - 30.0) * math.tan(math.radians(25.0))  # a 25 deg shaft
+    band = np.exp(-0.5 * (across / 2.5) ** 2) * ((cols > 30) & (cols < 170))
+    near = 10.0 * band + rng.exponential(1.0, shape)
+    far = rng.exponential(1.0, shape)  # the plane off the needle: no line
+    extent, profile, est = shaft_view(near, pixel_mm=pixel_mm)
+    assert extent is not None and est is not None and len(profile) >= 5
+    assert shaft_view(far, pixel_mm=pixel_mm) == (None, None, None)
+    extent_far, profile_far, est_far = shaft_view(far, pixel_mm=pixel_mm, along=est)
+    assert extent_far is None and est_far is None
+    assert [x for x, _ in profile_far] == [x for x, _ in profile]  # the same bins
+    assert all(0.5 < e < 2.0 for _, e in profile_far)  # near the floor (mean 1)
+    assert all(e > 3.0 for _, e in profile)
+    # a window that shows its own line keeps its own
+    assert shaft_view(near, pixel_mm=pixel_mm, along=est)[1] == profile
+
+
+def test_combined_restore_in_the_shaft_region_measures_there_and_replays(tmp_path):
+    """axis "both" with region "shaft": every window's E is the mean over its own shaft
+    region (not the image), and replay re-measures it so, decision for decision."""
+    from vibalign.energy import energy_metric
+    from vibalign.session import H5SessionWriter
+
+    w = sim_world(seed=5, preset="small")
+    w.sim.misalign(offset_mm=0.8, rotation_deg=4.0)
+    path = tmp_path / "both_region.h5"
+    cfg = _small_config(w).replace(region="shaft", metric="tapered")
+    s = restore(w.robot, w.source, w.vibrator, cfg, sinks=[H5SessionWriter(path, fsync=False)],
+                **w.restore_kwargs())  # fmt: skip
+    assert s.status in ("converged", "budget")
+    a = s.acquisitions[0]
+    assert a.energy != pytest.approx(energy_metric(a.heatmap), rel=1e-3)
+    rep = replay_session(path)
+    assert rep.energies_match and rep.decisions_match
 
 
 def test_fit_profile_recovers_drawn_centres_from_noisy_profiles():

@@ -423,12 +423,39 @@ def _located(heatmap, pixel_mm):
     return heat, est
 
 
-def shaft_view(heatmap, *, pixel_mm: float | None):
-    """``(shaft_extent, shaft_profile)`` of one heatmap from one line fit."""
+def shaft_view(heatmap, *, pixel_mm: float | None, along=None):
+    """``(shaft_extent, shaft_profile, estimate)`` of one heatmap from one line fit.
+
+    Parameters
+    ----------
+    heatmap : (H, W) ndarray or None
+    pixel_mm : float or None
+    along : NeedleEstimate, optional
+        The shaft located in an earlier window.  When this heatmap's own line fit finds
+        no shaft, the profile is taken along that line instead (extent and estimate are
+        then ``None``): the plane far from the needle shows no line, and the energy of
+        the bins where the shaft lies, near their floors, is the evidence that the
+        needle is not there.  Without it such windows told the profile model nothing,
+        and an approach could walk on while E fell (a realistic run went to 9.7 mm).
+
+    Returns
+    -------
+    extent : (x0, x1, confidence) or None
+        As :func:`shaft_extent`.
+    profile : tuple of (x_mm, energy) pairs, or None
+        As :func:`shaft_profile`.
+    estimate : NeedleEstimate or None
+        This heatmap's own shaft.
+    """
     found = _located(heatmap, pixel_mm)
     if found is None:
-        return None, None
-    return _extent(*found, pixel_mm), _profile(*found, pixel_mm)
+        if along is None or along.line_px is None or pixel_mm is None or heatmap is None:
+            return None, None, None
+        heat = np.asarray(heatmap, float)
+        if heat.ndim != 2 or not np.isfinite(heat).all():
+            return None, None, None
+        return None, _profile(heat, along, pixel_mm), None
+    return _extent(*found, pixel_mm), _profile(*found, pixel_mm), found[1]
 
 
 def shaft_extent(heatmap, *, pixel_mm: float | None) -> tuple[float, float, float] | None:

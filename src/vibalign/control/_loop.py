@@ -250,12 +250,16 @@ class _CombinedControlled(_Controlled):
 
     Each record holds the translation in ``position`` (and ``command_*``, ``move_made``)
     and both axes in ``extra``: ``position_deg``, ``shaft_mm`` (what the controller saw of
-    the shaft), ``move_requested``, ``move_sent``, ``move_made_both`` (``[mm, deg]``).
+    the shaft), ``profile`` and ``profile_along`` (``"own"``: this window's line;
+    ``"earlier"``: no line here, read along the brightest earlier window's shaft),
+    ``move_requested``, ``move_sent``, ``move_made_both`` (``[mm, deg]``).
     """
 
     def __init__(self, config: RestoreConfig, robot, clock) -> None:
         super().__init__(config, robot, clock)
         self.state = initial_combined_state(config)
+        # the brightest window's shaft: where later windows that show no line are read
+        self.along, self.along_energy = None, -math.inf
 
     @property
     def phase(self) -> str:
@@ -271,7 +275,12 @@ class _CombinedControlled(_Controlled):
         cfg, lim = self.config, self.config.limits
         deg = axis_position(acq.pose, self.start_pose, Axis.ROTATION)
         spread = _window_spread(batch, cfg, m)
-        found, profile = shaft_view(m.heatmap, pixel_mm=cfg.pixel_mm)
+        found, profile, est = shaft_view(m.heatmap, pixel_mm=cfg.pixel_mm, along=self.along)
+        if est is not None and m.energy > self.along_energy:
+            self.along, self.along_energy = est, float(m.energy)
+        acq.extra["profile_along"] = (
+            "own" if found is not None else ("earlier" if profile is not None else None)
+        )
         shaft = None if found is None else [found[0], found[1]]
         profile = None if profile is None else [list(v) for v in profile]
         elapsed = float(self.clock() - self.t0)
