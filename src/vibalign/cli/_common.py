@@ -100,6 +100,11 @@ NormaliseOption = Annotated[
     ),
 ]
 
+BenchMetricOption = Annotated[
+    str,
+    typer.Option("--metric", help="Energy measured: paper (default), tracked, lockin or tapered."),
+]
+
 RegionOption = Annotated[
     str | None,
     typer.Option(

@@ -12,6 +12,7 @@ from typing import Annotated
 import typer
 
 from ._common import (
+    BenchMetricOption,
     MotionOption,
     NormaliseOption,
     RegionOption,
@@ -471,12 +472,7 @@ def register(app: typer.Typer) -> None:
                 "or tcp://HOST:PORT (a running dask scheduler). Needs vibalign[dask].",
             ),
         ] = None,
-        metric: Annotated[
-            str,
-            typer.Option(
-                "--metric", help="Energy measured: paper (default), tracked, lockin or tapered."
-            ),
-        ] = "paper",
+        metric: BenchMetricOption = "paper",
         region: RegionOption = None,
         sim_kernels: SimKernelsOption = None,
     ) -> None:
@@ -530,12 +526,7 @@ def register(app: typer.Typer) -> None:
             str | None,
             typer.Option("--scheduler", help="Dask: 'local' or tcp://HOST:PORT (vibalign[dask])."),
         ] = None,
-        metric: Annotated[
-            str,
-            typer.Option(
-                "--metric", help="Energy measured: paper (default), tracked, lockin or tapered."
-            ),
-        ] = "paper",
+        metric: BenchMetricOption = "paper",
         region: RegionOption = None,
         sim_kernels: SimKernelsOption = None,
     ) -> None:
