@@ -405,15 +405,23 @@ def _local_minima(cost: np.ndarray, k: int) -> list[tuple[int, int]]:
     return out
 
 
-def _located(heatmap, pixel_mm):
-    """``(heat, estimate)`` of a usable heatmap, or None (see :func:`shaft_extent`)."""
+def _usable(heatmap, pixel_mm):
+    """The heatmap as a float array when a shaft can be read from it, else None."""
     if heatmap is None or pixel_mm is None:
         return None
-    from ..energy import locate_needle
-
     heat = np.asarray(heatmap, float)
     if heat.ndim != 2 or not np.isfinite(heat).all() or heat.max() <= 0:
         return None
+    return heat
+
+
+def _located(heatmap, pixel_mm):
+    """``(heat, estimate)`` of a usable heatmap, or None (see :func:`shaft_extent`)."""
+    heat = _usable(heatmap, pixel_mm)
+    if heat is None:
+        return None
+    from ..energy import locate_needle
+
     try:
         est = locate_needle(heat)
     except ValueError:
@@ -449,12 +457,8 @@ def shaft_view(heatmap, *, pixel_mm: float | None, along=None):
     """
     found = _located(heatmap, pixel_mm)
     if found is None:
-        if along is None or along.line_px is None or pixel_mm is None or heatmap is None:
-            return None, None, None
-        heat = np.asarray(heatmap, float)
-        if heat.ndim != 2 or not np.isfinite(heat).all():
-            return None, None, None
-        return None, _profile(heat, along, pixel_mm), None
+        heat = None if along is None or along.line_px is None else _usable(heatmap, pixel_mm)
+        return None, None if heat is None else _profile(heat, along, pixel_mm), None
     return _extent(*found, pixel_mm), _profile(*found, pixel_mm), found[1]
 
 
