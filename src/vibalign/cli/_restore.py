@@ -306,6 +306,14 @@ def register(app: typer.Typer) -> None:
         robot_host: Annotated[str | None, typer.Option("--robot-host", help="UR: address.")] = None,
         capture: Annotated[str | None, typer.Option("--capture", help="UR: frame grabber.")] = None,
         vibrator: Annotated[str | None, typer.Option("--vibrator", help="UR: vibrator.")] = None,
+        follow_drift: Annotated[
+            bool,
+            typer.Option(
+                "--follow-drift",
+                help="Write the drift the sweeps measure into the configuration "
+                "(drift_mm_per_s): the controller then follows the drifting plane.",
+            ),
+        ] = False,
         json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
     ) -> None:
         """Sweep offsets around the current pose, fit the attenuation curve, write TOML."""
@@ -346,6 +354,7 @@ def register(app: typer.Typer) -> None:
                 repeats=repeats,
                 config=base,
                 sleep=w.sleep,
+                follow_drift=follow_drift,
             )
             if result.config.axis.value == "both" and w.sim is not None:
                 pixel = float(w.sim.imaging.pixel_mm[1])  # the image's columns, mm
@@ -365,9 +374,16 @@ def register(app: typer.Typer) -> None:
             echo_json(summary)
         else:
             c = result.config
+            drift = ""
+            if "drift" in fit:
+                drift = (
+                    f"; drift {fit['drift'] * 1000:+.2f} +- {fit['drift_sd'] * 1000:.2f} um/s, "
+                    f"used {c.drift_mm_per_s * 1000:+.2f}"
+                )
             print(
                 f"wrote {output}: kp={c.kp:.4g} {c.axis.unit}/unit, e_max={c.e_max:.4g}, "
-                f"threshold={c.threshold:.3g} (fit width {fit['width']:.3g} {c.axis.unit})"
+                f"threshold={c.threshold:.3g} (fit width {fit['width']:.3g} {c.axis.unit}"
+                f"{drift})"
             )
 
     @app.command("demo")

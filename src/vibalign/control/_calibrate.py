@@ -18,7 +18,7 @@ from ._config import RestoreConfig, clip_move
 from ._controller import attenuation_model
 from ._loop import axis_position, measure_settings
 
-__all__ = ["CalibrationResult", "attenuation_model", "calibrate", "fit_attenuation"]
+__all__ = ["CalibrationResult", "attenuation_model", "calibrate", "fit_attenuation", "fit_drift"]
 
 #: Windows measured at every calibration offset (``calibrate(windows_per_offset=...)``).
 #: Under the realistic preset's 11-18 % window-to-window CV one window per offset put the
@@ -84,6 +84,69 @@ def fit_attenuation(offsets, energies, sigma=None) -> dict[str, float]:
     }
 
 
+def fit_drift(offsets, times, energies, sigma=None, *, start=None) -> dict[str, float]:
+    """Fit the attenuation curve with a centre that moves at a constant rate.
+
+    ``E = floor + amplitude * exp(-(x - center - drift * (t - t_mid))^2 / (2 width^2))``
+    (scipy.optimize.curve_fit), ``t_mid`` the middle of the windows' times.  The sweeps
+    of alternating direction see the curve at each offset early and late, which is what
+    separates a drift from the curve's shape.
+
+    Parameters
+    ----------
+    offsets, times, energies : (N,) array_like
+        Every window: its position, its time (s) and its E_avg; N >= 6.
+    sigma : (N,) array_like or None
+        Standard deviation of each energy.
+    start : dict or None
+        :func:`fit_attenuation` parameters to start from (default: fitted here).
+
+    Returns
+    -------
+    params : dict
+        ``drift`` (axis units per second), ``drift_sd`` (its standard error, from the
+        covariance scaled by the residuals), ``center`` (at ``t_mid``), ``width``,
+        ``t_mid``.
+    """
+    from scipy.optimize import curve_fit
+
+    x, t, y = (np.asarray(v, dtype=float) for v in (offsets, times, energies))
+    if not (x.shape == t.shape == y.shape) or x.ndim != 1 or x.size < 6:
+        raise InputError(
+            "fit_drift: need at least 6 (offset, time, energy) triples of equal length"
+        )
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(t)) and np.all(np.isfinite(y))):
+        raise InputError("fit_drift: offsets, times and energies must be finite")
+    t_mid = 0.5 * float(t.min() + t.max())
+    span_t = float(np.ptp(t))
+    if span_t <= 0:
+        raise InputError("fit_drift: the windows' times must differ")
+    p = start if start is not None else fit_attenuation(x, y, sigma)
+    span = float(np.ptp(x)) or 1.0
+
+    def model(xt, floor, amplitude, center, width, drift):
+        xx, tt = xt
+        return attenuation_model(xx - drift * (tt - t_mid), floor, amplitude, center, width)
+
+    p0 = [p["floor"], max(p["amplitude"], 1e-12), p["center"], p["width"], 0.0]
+    vmax = 2.0 * span / span_t  # the centre crosses the sweep twice over: not a drift
+    lo = [0.0, 0.0, float(x.min()) - span, span / 100, -vmax]
+    hi = [np.inf, np.inf, float(x.max()) + span, 4 * span, vmax]
+    p0 = [min(max(v, a + 1e-12 * (abs(a) + 1)), b) for v, a, b in zip(p0, lo, hi, strict=True)]
+    try:
+        popt, pcov = curve_fit(model, (x, t), y, p0=p0, bounds=(lo, hi), sigma=sigma, maxfev=10000)
+    except (RuntimeError, ValueError) as exc:
+        raise InputError(f"fit_drift: the drifting curve did not fit ({exc})") from None
+    sd = float(math.sqrt(pcov[4, 4])) if np.isfinite(pcov[4, 4]) else math.inf
+    return {
+        "drift": float(popt[4]),
+        "drift_sd": sd,
+        "center": float(popt[2]),
+        "width": float(popt[3]),
+        "t_mid": t_mid,
+    }
+
+
 @dataclass(frozen=True)
 class CalibrationResult:
     """What :func:`calibrate` measured and the configuration derived from it.
@@ -118,6 +181,7 @@ class CalibrationResult:
             "e_max": c.e_max,
             "threshold": c.threshold,
             "width": c.width,
+            "drift_mm_per_s": c.drift_mm_per_s,
             "fit": dict(self.fit),
             "repeat_cv": float(np.std(self.repeat_energies) / np.mean(self.repeat_energies))
             if self.repeat_energies.size and np.mean(self.repeat_energies) > 0
@@ -223,6 +287,7 @@ def calibrate(
     config: RestoreConfig | None = None,
     sleep: Callable[[float], None] = time.sleep,
     return_to_start: bool = True,
+    follow_drift: bool = False,
 ) -> CalibrationResult:
     """Sweep offsets around the current pose and derive a restoration configuration.
 
@@ -250,6 +315,13 @@ def calibrate(
         Settle wait after each move.
     return_to_start : bool
         Move back to the start pose at the end.
+    follow_drift : bool
+        Axes "translation" and "both": hand the drift the sweeps measure
+        (:func:`fit_drift`, shrunk by :func:`shrunk_drift`) to the controller as
+        ``drift_mm_per_s``.  Off by default: in simulation it removed part of the
+        lag it is for but did not make restorations more accurate (docs/results.md,
+        "A drifting plane"); the estimate is in ``fit`` (``drift``, ``drift_sd``)
+        either way.
 
     Returns
     -------
@@ -266,6 +338,7 @@ def calibrate(
             config=config,
             sleep=sleep,
             return_to_start=return_to_start,
+            follow_drift=follow_drift,
         )
     base = config if config is not None else RestoreConfig(axis=axis)
     if base.axis is not axis:
@@ -289,12 +362,16 @@ def calibrate(
         started = True
     start = robot.pose()
 
+    times: list[float | None] = []  # each window's mid time, in the order measured
+
     def measure_here() -> float:
         settings = measure_settings(base)
         batch = source.acquire(settings.window)
+        stamps = batch.timestamps
+        times.append(None if stamps is None else float(np.mean(stamps)))
         reference = None
-        if settings.metric == "lockin" and batch.timestamps is not None:
-            reference = vibrator.readback(float(batch.timestamps[0]) - 1.0 / batch.fs)
+        if settings.metric == "lockin" and stamps is not None:
+            reference = vibrator.readback(float(stamps[0]) - 1.0 / batch.fs)
         return measure(batch, settings, reference=reference).energy
 
     def go_to(target: float) -> None:
@@ -312,14 +389,17 @@ def calibrate(
     order = sorted(offs)
     try:
         while True:
+            times.clear()
             rep = np.array([measure_here() for _ in range(repeats)])
             seen_x: dict[float, list[float]] = {o: [] for o in order}
             seen_e: dict[float, list[float]] = {o: [] for o in order}
+            seen_t: dict[float, list[float | None]] = {o: [] for o in order}
             for sweep in range(windows_per_offset):
                 for off in order if sweep % 2 == 0 else order[::-1]:
                     go_to(off)
                     seen_x[off].append(axis_position(robot.pose(), start, axis))
                     seen_e[off].append(measure_here())
+                    seen_t[off].append(times[-1])
             cv = _repeat_cv(rep, np.array([seen_e[o] for o in order]))
             # windows too short for the rig's disturbances: lengthen them and measure
             # again (decided on every window of the sweep, not on the few repeats)
@@ -344,6 +424,11 @@ def calibrate(
     fit = fit_attenuation(x, e, sigma)
     gains = derive_gains(fit, rep, axis=axis, offset_windows=windows)
     kp = gains.get("kp", base.kp)
+    drift = base.drift_mm_per_s
+    if axis is Axis.TRANSLATION:
+        fit.update(_sweep_drift(rep, times[:repeats], seen_x, seen_e, seen_t, order, cv, fit))
+        if follow_drift:
+            drift = shrunk_drift(fit.get("drift", 0.0), fit.get("drift_sd", math.inf))
     result_cfg = base.replace(
         kp=kp,
         e_max=gains["e_max"],
@@ -352,6 +437,7 @@ def calibrate(
         flank=gains["flank"],
         repeat_cv=gains["repeat_cv"],
         floor_fraction=gains["floor_fraction"],
+        drift_mm_per_s=drift,
         # the width prior is no tighter than the calibration knows the width
         width_prior_cv=min(max(base.width_prior_cv, gains["width_cv"]), MAX_WIDTH_PRIOR_CV),
     )
@@ -363,6 +449,36 @@ def calibrate(
         fit=fit,
         offset_windows=windows,
     )
+
+
+def shrunk_drift(drift: float, sd: float) -> float:
+    """The drift handed to the controller: the estimate shrunk towards 0 by
+    ``max(0, 1 - 1 / z^2)``, ``z = drift / sd`` (the empirical-Bayes posterior mean under
+    a zero-mean normal prior whose variance is estimated as ``drift^2 - sd^2``), so an
+    estimate within its noise adds no noise and a clear one is used nearly whole."""
+    if not (math.isfinite(drift) and math.isfinite(sd)) or drift == 0.0:
+        return 0.0
+    if sd <= 0:
+        return float(drift)
+    keep = 1.0 - (sd / drift) ** 2
+    return float(drift * keep) if keep > 0 else 0.0
+
+
+def _sweep_drift(rep, rep_times, seen_x, seen_e, seen_t, order, cv, fit) -> dict[str, float]:
+    """:func:`fit_drift` over every window of a calibration (the repeats at the start
+    pose and each sweep's windows); ``{}`` when a window has no time or it does not fit."""
+    x = [0.0] * len(rep) + [v for o in order for v in seen_x[o]]
+    t = list(rep_times) + [v for o in order for v in seen_t[o]]
+    e = list(rep) + [v for o in order for v in seen_e[o]]
+    if len(x) < 6 or any(v is None for v in t) or np.ptp(np.asarray(t, float)) <= 0:
+        return {}
+    ea = np.asarray(e, float)
+    sigma = cv * np.maximum(ea, 1e-12 * max(float(ea.max()), 1e-300)) if cv > 0 else None
+    try:
+        got = fit_drift(x, t, e, sigma, start=fit)
+    except InputError:
+        return {}
+    return {"drift": got["drift"], "drift_sd": got["drift_sd"]}
 
 
 def _calibrate_both(robot, source, vibrator, *, config, **kwargs) -> CalibrationResult:
@@ -386,6 +502,7 @@ def _calibrate_both(robot, source, vibrator, *, config, **kwargs) -> Calibration
         flank=c.width,
         repeat_cv=c.repeat_cv,
         floor_fraction=c.floor_fraction,
+        drift_mm_per_s=c.drift_mm_per_s,
         window_frames=c.window_frames,
         width_prior_cv=c.width_prior_cv,
     )

@@ -67,7 +67,7 @@ import numpy as np
 
 from .._errors import InputError
 from .._types import Axis
-from ._config import RestoreConfig
+from ._config import RestoreConfig, relative_to_drift
 from ._estimator import WIDTH_BOUNDS, energy_sigma
 
 __all__ = [
@@ -999,7 +999,7 @@ def combined_step(
             f"got {o.energy}, {o.position_mm}, {o.position_deg}"
         )
     cfg = state.config
-    p = (float(o.position_mm), float(o.position_deg))
+    p = (relative_to_drift(cfg, float(o.position_mm), o.elapsed_s), float(o.position_deg))
     sigma = energy_sigma(
         float(o.energy),
         relative=math.hypot(cfg.repeat_cv, cfg.landscape_cv),

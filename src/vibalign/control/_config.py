@@ -15,7 +15,7 @@ from .._settings import Settings
 from .._types import Axis
 from ..energy import AMPLITUDE_EXPONENT
 
-__all__ = ["STRATEGIES", "RestoreConfig", "SafetyLimits", "clip_move"]
+__all__ = ["STRATEGIES", "RestoreConfig", "SafetyLimits", "clip_move", "relative_to_drift"]
 
 STRATEGIES = ("paper", "refine", "flank", "model")
 
@@ -200,6 +200,15 @@ class RestoreConfig(Settings):
         calibration; ``None``: no prior on the floor.
     floor_prior_sd : float
         Standard deviation of that prior (fraction units).
+    drift_mm_per_s : float
+        Drift of the needle plane along the probe's elevation axis (mm/s, in the
+        translation's sign): where the probe must be to stay on the needle moves this
+        fast.  :func:`~vibalign.control.calibrate` measures it from its sweeps and sets
+        it with ``follow_drift=True`` (0 when the sweeps do not show one).  The
+        controller (every strategy but "paper", axes
+        "translation" and "both") reads each window's position relative to the drifting
+        plane, ``position - drift_mm_per_s * elapsed_s``, so that windows taken earlier
+        in the run point at where the needle is now; 0 (the default) is a static plane.
     confidence_z : float
         The peak's interval is ``centre +- confidence_z * sd`` (1.96: 95 %).
     peak_tolerance : float or None
@@ -313,6 +322,7 @@ class RestoreConfig(Settings):
     width_prior_cv: _NonNegative = 0.3
     floor_fraction: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] | None = None
     floor_prior_sd: _Positive = 0.15
+    drift_mm_per_s: Annotated[float, Field(ge=-1.0, le=1.0, allow_inf_nan=False)] = 0.0
     confidence_z: _Positive = 1.96
     peak_tolerance: Annotated[_Positive | None, _axis_default("peak_tolerance")] = None
     bracket_z: _Positive = 2.0
@@ -431,3 +441,18 @@ class RestoreConfig(Settings):
             text = "".join(f"# {line}\n" for line in comment.splitlines()) + text
         path.write_text(text, encoding="utf-8")
         return path
+
+
+def relative_to_drift(cfg: RestoreConfig, position: float, elapsed_s) -> float:
+    """A window's translation as the controller reads it: relative to the needle plane
+    drifting at ``cfg.drift_mm_per_s`` since the run started (unchanged without a
+    drift, a time, on the rotation axis or for strategy "paper").
+
+    Moves stay relative, so a target found in these coordinates is reached by the same
+    move from the current window (the plane moves ``drift * (a move and a window)``,
+    a few um, before the probe gets there).
+    """
+    v = cfg.drift_mm_per_s
+    if not v or elapsed_s is None or cfg.axis is Axis.ROTATION or cfg.strategy == "paper":
+        return position
+    return position - v * float(elapsed_s)

@@ -17,7 +17,7 @@ import math
 from dataclasses import dataclass
 
 from .._errors import InputError
-from ._config import RestoreConfig
+from ._config import RestoreConfig, relative_to_drift
 from ._estimator import energy_sigma
 from ._policy import bracketed, model_fit, next_position, seek_target
 
@@ -408,7 +408,7 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
     cfg = state.config
     obs = Observation(
         energy=float(o.energy),
-        position=float(o.position),
+        position=relative_to_drift(cfg, float(o.position), o.elapsed_s),
         noise_floor=None if o.noise_floor is None else float(o.noise_floor),
         spread=None if o.spread is None else float(o.spread),
         elapsed_s=None if o.elapsed_s is None else float(o.elapsed_s),
