@@ -163,3 +163,110 @@ def test_calibration_reports_the_drift_and_hands_it_on_only_when_asked():
     cal = calibrate(w.robot, w.source, w.vibrator, axis="both")
     assert cal.fit["drift"] == pytest.approx(0.01, rel=0.35)
     assert cal.config.drift_mm_per_s == 0.0
+
+
+# -- the shaft's line as evidence (RestoreConfig.prefer_line) ---------------------------
+
+
+def _edge_world(rng):
+    """A landscape as the realistic preset's shaft region reads it (docs/results.md):
+    the needle's fall out to about 2.6 mm, where its line fades, and beyond it the
+    tissue-motion background, here drawn to read higher the farther the probe goes."""
+    offset = float(rng.uniform(2.6, 3.0) * rng.choice([-1.0, 1.0]))
+    width, floor = 1.5 * rng.uniform(0.85, 1.15), 0.2 * rng.uniform(0.8, 1.2)
+    reach = 2.6 * rng.uniform(0.9, 1.1)  # where the line fades
+    rise = rng.uniform(0.05, 0.15)  # background gain per mm beyond it
+
+    def observe(x):
+        d = abs(x - offset)
+        needle = floor + (1 - floor) * math.exp(-0.5 * (d / width) ** 2)
+        background = 0.33 + rise * max(d - reach, 0.0)
+        seen = d < reach
+        return (needle if seen else max(needle, background)), (0.6 if seen else 0.0)
+
+    return offset, observe
+
+
+def _drive_lined(cfg, observe, rng, cv):
+    state, pos = initial_state(cfg), 0.0
+    for _ in range(60):
+        e, conf = observe(pos)
+        e *= max(1.0 + cv * rng.standard_normal(), 0.05)
+        state, cmd = step(state, Observation(energy=e, position=pos, line_confidence=conf))
+        sent, _ = clip_move(cmd.move, pos, axis=cfg.axis, limits=cfg.limits)
+        pos += sent
+        if cmd.done:
+            return pos
+    raise AssertionError("controller never finished")
+
+
+def test_a_window_that_shows_the_line_outranks_one_that_does_not():
+    """Starts 2.6-3 mm off, at the edge of the line's reach: reading E alone, the rising
+    background leads runs away; with the line as evidence they come back."""
+    ends = {}
+    for prefer in (True, False):
+        rng = np.random.default_rng(21)
+        cfg = RestoreConfig(width=1.5, floor_fraction=0.2, repeat_cv=0.05, prefer_line=prefer)
+        errs = []
+        for _ in range(20):
+            offset, observe = _edge_world(rng)
+            errs.append(_drive_lined(cfg, observe, rng, 0.05) - offset)
+        ends[prefer] = np.abs(errs)
+    assert np.sum(ends[True] <= 0.3) >= 18, ends[True].round(2)
+    assert np.sum(ends[False] > 1.0) >= 4, ends[False].round(2)  # the runaways it prevents
+
+
+def test_without_a_line_measured_the_rule_changes_nothing():
+    rng = np.random.default_rng(3)
+    _, observe = _edge_world(rng)
+    runs = []
+    for prefer in (True, False):
+        cfg = RestoreConfig(width=1.5, floor_fraction=0.2, repeat_cv=0.05, prefer_line=prefer)
+        state, pos, moves = initial_state(cfg), 0.0, []
+        for _ in range(12):
+            state, cmd = step(state, Observation(energy=observe(pos)[0], position=pos))
+            moves.append(cmd.move)
+            pos += clip_move(cmd.move, pos, axis=cfg.axis, limits=cfg.limits)[0]
+            if cmd.done:
+                break
+        runs.append(moves)
+    assert runs[0] == runs[1]
+
+
+@pytest.mark.slow
+def test_a_run_whose_probe_step_loses_the_line_replays_its_decisions(tmp_path):
+    from vibalign.control import replay_session, restore
+    from vibalign.hardware._worlds import sim_world
+    from vibalign.session import H5SessionWriter
+    from vibalign.sim._config import PRESETS
+
+    nuisance = {**PRESETS["realistic"]["nuisance"], "noise_db": -22.0}
+    path = tmp_path / "line.h5"
+    with sim_world(seed=3, preset="small", **nuisance) as w:
+        cfg = RestoreConfig(
+            region="shaft",
+            metric="tapered",
+            pixel_mm=float(w.sim.imaging.pixel_mm[1]),
+            settle_s=0.0,
+            width=1.5,
+            floor_fraction=0.2,
+            threshold=0.1,
+            kp=4.0,
+        )
+        w.sim.misalign(offset_mm=3.0)
+        with H5SessionWriter(path, fsync=False) as sink:
+            s = restore(w.robot, w.source, w.vibrator, cfg, sinks=[sink], **w.restore_kwargs())
+        assert abs(w.truth()["offset_mm"]) < 0.3
+    confs = [a.extra.get("line_confidence") for a in s.acquisitions]
+    assert confs[0] > 0 and confs[1] == 0.0  # the probe step went away and lost the line
+    r = replay_session(path)
+    assert r.energies_match is True, r.energy_differences
+    assert r.decisions_match is True, r.decision_differences
+
+
+def test_replay_feeds_the_recorded_line_confidence_to_the_controller():
+    from vibalign.control._replay import _observation
+
+    obs = _observation(5.0, 1.0, {"line_confidence": 0.0, "elapsed_s": 4.0})
+    assert obs.line_confidence == 0.0 and obs.elapsed_s == 4.0
+    assert _observation(5.0, 1.0, {}).line_confidence is None

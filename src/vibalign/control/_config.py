@@ -271,6 +271,16 @@ class RestoreConfig(Settings):
         region keeps its fall (measured in docs/results.md); needs ``pixel_mm``.
     region_mm : float
         Half width (mm) of the ``"shaft"`` region.
+    prefer_line : bool
+        Axis "translation" under ``region="shaft"``, every strategy but "paper" (on
+        rotation it was measured no better, docs/results.md): a window whose heatmap
+        shows no line (``locate_needle``'s confidence 0), once the run has seen one,
+        counts at most the dimmest lined window's E less the threshold ``T``: it ranks
+        below every window that shows the needle.  2.5-3 mm off the plane the line
+        fades, while the tissue-motion background, which a region without a line
+        follows, can read higher farther away (docs/results.md).  And when neither the
+        start nor the probe step shows a line, strategies "flank" and "refine" look at
+        the other side of the start before following E.
     profile_cv : float
         Axis "both": relative standard deviation of the energy of one lateral bin of the
         shaft's profile (a few hundred pixels of speckle and the landscape's bumps);
@@ -345,6 +355,7 @@ class RestoreConfig(Settings):
     pixel_mm: _Positive | None = None
     region: Literal["shaft"] | None = None
     region_mm: _Positive = 2.0
+    prefer_line: bool = True
     profile_cv: _Positive = 0.18
     combined_model: Literal["profile", "ridge"] = "profile"
     limits: Annotated[SafetyLimits, Field(strict=False)] = Field(default_factory=SafetyLimits)

@@ -17,6 +17,7 @@ import math
 from dataclasses import dataclass
 
 from .._errors import InputError
+from .._types import Axis
 from ._config import RestoreConfig, relative_to_drift
 from ._estimator import energy_sigma
 from ._policy import bracketed, model_fit, next_position, seek_target
@@ -88,6 +89,10 @@ class Observation:
         Standard error of ``energy`` from the window itself
         (:attr:`vibalign.energy.Measurement.stderr`, metrics ``tracked``/``lockin``);
         ``None`` or ``nan``: not measured.
+    line_confidence : float or None
+        Confidence of the shaft's line in the window's heatmap under ``region="shaft"``
+        (:attr:`vibalign.energy.Measurement.line_confidence`; 0: no line);
+        ``None``: not measured (see ``RestoreConfig.prefer_line``).
     """
 
     energy: float
@@ -96,6 +101,7 @@ class Observation:
     spread: float | None = None
     elapsed_s: float | None = None
     stderr: float | None = None
+    line_confidence: float | None = None
 
     @property
     def has_signal_info(self) -> bool:
@@ -139,6 +145,9 @@ class ControllerState:
     e_max_seen: float = 0.0
     history: tuple[tuple[float, float], ...] = ()
     sigmas: tuple[float, ...] = ()
+    # per window: its measured E and whether its heatmap showed a line (None: unknown);
+    # ``history`` holds the energies the rules compare (see RestoreConfig.prefer_line)
+    measured: tuple[tuple[float, bool | None], ...] = ()
     signal_seen: bool = False
     other_side_tried: bool = False
     last_move: float = 0.0
@@ -336,6 +345,17 @@ def _done(state, obs, history, status, move=0.0, note=""):
     return new, Command(move=move, done=True, status=status, note=note or status)
 
 
+def _line_rule(cfg: RestoreConfig) -> bool:
+    """``prefer_line`` applies: translation (on rotation it was measured no better),
+    every strategy but the literal "paper"."""
+    return cfg.prefer_line and cfg.strategy != "paper" and cfg.axis is Axis.TRANSLATION
+
+
+def _no_line_yet(measured) -> bool:
+    """Every window so far was measured for a line and showed none."""
+    return bool(measured) and all(seen is False for _, seen in measured)
+
+
 def _advanced(state, obs, history, **changes):
     """``state`` after taking ``obs`` into account, with ``changes`` on top."""
     return dataclasses.replace(
@@ -372,6 +392,34 @@ def sees_signal(cfg: RestoreConfig, obs: Observation) -> bool:
     return obs.energy > cfg.signal_snr * float(obs.noise_floor)
 
 
+def _ranked_by_line(state: ControllerState, obs: Observation, measured):
+    """``(state, obs)`` with the energies the rules compare (``RestoreConfig.prefer_line``).
+
+    Once a window has shown the shaft's line, each window that showed none counts at
+    most the dimmest lined window's E less the calibrated threshold (``T * e_ref``, the
+    change the rules take as real): it ranks below every window that shows the needle,
+    and the model fits see it moved no further than that.  Recomputed from the measured
+    energies at every step, so the windows before the first line are ranked too.
+    """
+    cfg = state.config
+    energies = [e for e, _ in measured]
+    lined_e = [e for e, seen in measured if seen]
+    if _line_rule(cfg) and lined_e:
+        e_ref = cfg.e_max if cfg.e_max is not None else max(lined_e)
+        margin = cfg.threshold * e_ref if cfg.normalize else cfg.threshold
+        cap = max(min(lined_e) - margin, 0.0)
+        energies = [min(e, cap) if seen is False else e for e, seen in measured]
+    ranked = tuple((p, e) for (p, _), e in zip(state.history, energies[:-1], strict=True))
+    state = dataclasses.replace(
+        state,
+        measured=measured,
+        history=ranked,
+        prev_energy=energies[-2] if len(energies) > 1 else state.prev_energy,
+        e_max_seen=max(energies[:-1], default=0.0),
+    )
+    return state, dataclasses.replace(obs, energy=energies[-1])
+
+
 def step(state: ControllerState, observation: Observation) -> tuple[ControllerState, Command]:
     """Advance the controller by one observation (see :func:`_step` for the rules).
 
@@ -401,11 +449,12 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
             "step: observation needs a finite energy >= 0 and a finite position, got "
             f"{o.energy}, {o.position}"
         )
-    for name in ("noise_floor", "spread", "elapsed_s", "stderr"):
+    for name in ("noise_floor", "spread", "elapsed_s", "stderr", "line_confidence"):
         v = getattr(o, name)
         if v is not None and not isinstance(v, (int, float)):
             raise InputError(f"step: observation {name} must be a number or None, got {v!r}")
     cfg = state.config
+    conf = o.line_confidence
     obs = Observation(
         energy=float(o.energy),
         position=relative_to_drift(cfg, float(o.position), o.elapsed_s),
@@ -413,6 +462,7 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
         spread=None if o.spread is None else float(o.spread),
         elapsed_s=None if o.elapsed_s is None else float(o.elapsed_s),
         stderr=None if o.stderr is None else float(o.stderr),
+        line_confidence=None if conf is None or not math.isfinite(conf) else float(conf),
     )
     signal = sees_signal(cfg, obs)
     state = dataclasses.replace(
@@ -420,6 +470,8 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
         sigmas=(*state.sigmas, observation_sigma(cfg, obs)),
         signal_seen=state.signal_seen or signal,
     )
+    lined = None if obs.line_confidence is None else obs.line_confidence > 0
+    state, obs = _ranked_by_line(state, obs, (*state.measured, (obs.energy, lined)))
     history = (*state.history, (obs.position, obs.energy))
     if obs.elapsed_s is not None and obs.elapsed_s > cfg.max_wall_s:
         new = _advanced(state, obs, history, phase=Phase.DONE, status="max_wall_time")
@@ -501,6 +553,9 @@ def _step(state: ControllerState, obs: Observation, history) -> tuple[Controller
 
     if state.phase is Phase.PROBE_STEP:
         direction = 1 if gain >= 0 else -1
+        blind = _line_rule(cfg) and _no_line_yet(state.measured)
+        if blind:
+            direction = -1  # neither window shows a line: E is the background's; look
         mag = prop(gain)
         if direction > 0:
             if cfg.strategy != "paper":
@@ -508,7 +563,8 @@ def _step(state: ControllerState, obs: Observation, history) -> tuple[Controller
             move, note = mag, "direction found"
         elif cfg.strategy != "paper":
             # go back past the start by S, so that start +- S bracket a peak at the start
-            move, note = (state.origin - cfg.probe_step) - p, "reverse"
+            move = (state.origin - cfg.probe_step) - p
+            note = "no line: other side" if blind else "reverse"
             move = max(move, -cfg.max_step)
         else:
             move, note = -mag, "reverse"

@@ -199,6 +199,9 @@ class _Controlled:
         acq.extra["spread"] = spread
         acq.extra["elapsed_s"] = elapsed
         acq.extra["stderr"] = m.stderr
+        line = None
+        if cfg.region is not None:  # whether the heatmap shows the shaft's line
+            line = acq.extra["line_confidence"] = float(m.line_confidence)
         self.state, command = step(
             self.state,
             Observation(
@@ -208,6 +211,7 @@ class _Controlled:
                 spread=spread,
                 elapsed_s=elapsed,
                 stderr=m.stderr,
+                line_confidence=line,
             ),
         )
         self.command = command

@@ -152,6 +152,7 @@ def replay_session(path: str | os.PathLike, *, config=None) -> ReplayReport:
                 "completed acquisitions"
             )
         compared = 0
+        rep_line = np.full(n, np.nan)  # the shaft line's confidence, recomputed
         for i in range(n):
             batch = sf.frames(i)
             if batch is None:
@@ -159,6 +160,7 @@ def replay_session(path: str | os.PathLike, *, config=None) -> ReplayReport:
             m = measure(batch, settings, reference=sf.reference(i))
             heat = m.heatmap
             rep_e[i] = m.energy
+            rep_line[i] = m.line_confidence
             compared += 1
             if rep_e[i] != rec_e[i]:
                 report.energy_differences.append(
@@ -195,8 +197,17 @@ def replay_session(path: str | os.PathLike, *, config=None) -> ReplayReport:
                 "spread": (r.extra or {}).get("spread"),
                 "elapsed_s": (r.extra or {}).get("elapsed_s"),
                 "stderr": (r.extra or {}).get("stderr"),
+                # recomputed where the frames are, else as recorded (region "shaft" only;
+                # sessions recorded before the controller read it have none)
+                "line_confidence": (
+                    None
+                    if "line_confidence" not in (r.extra or {})
+                    else float(rep_line[i])
+                    if np.isfinite(rep_line[i])
+                    else r.extra["line_confidence"]
+                ),
             }
-            for r in records
+            for i, r in enumerate(records)
         ]
     if config is None and not controlled:
         report.notes.append("no controller decisions recorded (raw recording)")
@@ -309,4 +320,5 @@ def _observation(energy, position, extra) -> Observation:
         spread=num("spread"),
         elapsed_s=num("elapsed_s"),
         stderr=num("stderr"),
+        line_confidence=num("line_confidence"),
     )

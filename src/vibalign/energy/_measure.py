@@ -212,6 +212,9 @@ class Measurement:
     region : (H, W) ndarray of bool or None
         The pixels ``energy`` averages under ``settings.region`` (:func:`shaft_region`);
         None for the whole image or its roi.
+    line_confidence : float
+        Under ``settings.region``: the confidence of the line the region follows
+        (:func:`locate_needle`; 0: the heatmap shows no line); ``nan`` otherwise.
     """
 
     heatmap: np.ndarray = field(repr=False)
@@ -223,6 +226,7 @@ class Measurement:
     f_vib_hz: float = math.nan
     stderr: float = math.nan
     region: np.ndarray | None = field(default=None, repr=False)
+    line_confidence: float = math.nan
 
     def has_signal(self, snr: float) -> bool:
         """False when E_avg is within ``snr`` times a finite noise floor."""
@@ -266,8 +270,13 @@ def shaft_region(heatmap: np.ndarray, settings: MeasureSettings) -> np.ndarray |
     The shaft is located in this heatmap (inside ``settings.roi``), so every window
     carries its own region and a replay finds the same one.
     """
+    return _region_and_confidence(heatmap, settings)[0]
+
+
+def _region_and_confidence(heatmap, settings: MeasureSettings):
+    """``(mask, line confidence)`` of :func:`shaft_region` (``(None, nan)``: no region)."""
     if settings.region is None:
-        return None
+        return None, math.nan
     heat = np.asarray(heatmap, dtype=np.float64)
     est = locate_needle(heat, roi=settings.roi)
     mask = est.region_mask(heat.shape, half_width_px=settings.region_px)
@@ -276,7 +285,7 @@ def shaft_region(heatmap: np.ndarray, settings: MeasureSettings) -> np.ndarray |
         inside = np.zeros_like(mask)
         inside[r : r + h, c : c + w] = True
         mask &= inside
-    return mask
+    return mask, float(est.confidence)
 
 
 def _energy(heatmap: np.ndarray, settings: MeasureSettings, mask=None) -> float:
@@ -312,7 +321,7 @@ def measure(
         raise InputError("measure: batch must be a FrameBatch (frames and fs)")
     fs = float(batch.fs)
     heat, f_vib, stderr = _heatmap(batch, fs, settings, reference)
-    mask = shaft_region(heat, settings)
+    mask, line_conf = _region_and_confidence(heat, settings)
     if mask is not None:
         stderr = math.nan  # the estimate's standard error is of the whole image's mean
     floor = math.nan
@@ -325,8 +334,9 @@ def measure(
             roi=settings.roi,
             mask=mask,
         )
+    energy = _energy(heat, settings, mask)
     return Measurement(
-        heat, _energy(heat, settings, mask), floor, settings, fs, len(batch), f_vib, stderr, mask
+        heat, energy, floor, settings, fs, len(batch), f_vib, stderr, mask, line_conf
     )
 
 
@@ -345,9 +355,12 @@ def measure_heatmap(
         Frames the heatmap spans.
     """
     heat = np.asarray(heatmap)
-    mask = shaft_region(heat, settings)
+    mask, line_conf = _region_and_confidence(heat, settings)
     energy = _energy(heat, settings, mask)
-    return Measurement(heat, energy, math.nan, settings, float(fs), int(n_frames), region=mask)
+    return Measurement(
+        heat, energy, math.nan, settings, float(fs), int(n_frames), region=mask,
+        line_confidence=line_conf,
+    )  # fmt: skip
 
 
 def noise_floor(
