@@ -5,10 +5,14 @@ measured once; each drawn trial then runs twice from the same world, with the
 calibrated configuration (``default``) and with ``--set NAME=VALUE`` over it
 (``variant``; JSON values, e.g. ``--set prefer_line=false``).  ``--axis translation`` or
 ``rotation`` draws the paper benchmark's trials of that axis, ``--axis both`` the
-combined benchmark's.  SIMULATION.  Writes JSON (every pair) and prints a table::
+combined benchmark's.  ``--follow-drift`` calibrates with ``follow_drift=True``, so
+``--set drift_mm_per_s=0`` compares following the measured drift with not.
+SIMULATION.  Writes JSON (every pair) and prints a table::
 
     PYTHONPATH=src .venv/bin/python benchmarks/paired_setting.py --axis translation \\
         --seeds 9191,7373 --set prefer_line=false --workers 2
+    PYTHONPATH=src .venv/bin/python benchmarks/paired_setting.py --axis both \\
+        --seeds 8282,9393 --follow-drift --set drift_mm_per_s=0 --workers 2
 """
 
 from __future__ import annotations
@@ -21,7 +25,9 @@ from pathlib import Path
 import numpy as np
 
 
-def _reference(axis: str, preset: str, metric: str, region: str | None) -> dict:
+def _reference(
+    axis: str, preset: str, metric: str, region: str | None, follow_drift: bool = False
+) -> dict:
     from vibalign.control import RestoreConfig, calibrate
     from vibalign.control._benchmark import _placement
     from vibalign.hardware._worlds import sim_world
@@ -30,8 +36,10 @@ def _reference(axis: str, preset: str, metric: str, region: str | None) -> dict:
     base = RestoreConfig(axis=axis, metric=metric, region=region)
     if region is not None or axis == "both":
         base = base.replace(pixel_mm=float(w.sim.imaging.pixel_mm[1]))
-    cal = calibrate(w.robot, w.source, w.vibrator, axis=axis, config=base)
-    return cal.config.replace(e_max=None).to_dict()
+    cal = calibrate(
+        w.robot, w.source, w.vibrator, axis=axis, config=base, follow_drift=follow_drift
+    )
+    return {"config": cal.config.replace(e_max=None).to_dict(), "fit": dict(cal.fit)}
 
 
 def run_pair(axis: str, spec: dict, configs: dict) -> dict:
@@ -55,6 +63,7 @@ def _summary(rows: list[dict], arm: str) -> dict:
     out = {
         "mean_abs": float(np.mean(np.abs(err))),
         "median_abs": float(np.median(np.abs(err))),
+        "median_signed": float(np.median(err)),
         "worst": float(np.max(np.abs(err))),
         "positions_mean": float(np.mean([r[arm]["positions"] for r in rows])),
     }
@@ -80,6 +89,7 @@ def main() -> None:
     ap.add_argument("--metric", default="tapered")
     ap.add_argument("--region", default="shaft", help="'shaft' or 'none' (the whole image)")
     ap.add_argument("--set", action="append", required=True, metavar="NAME=VALUE")
+    ap.add_argument("--follow-drift", action="store_true", help="calibrate with follow_drift=True")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--out", default="benchmarks/results/paired_setting.json")
     a = ap.parse_args()
@@ -92,7 +102,8 @@ def main() -> None:
         except json.JSONDecodeError:
             changes[name.strip()] = value
     t0 = time.perf_counter()
-    ref = _reference(a.axis, a.preset, a.metric, region)
+    cal = _reference(a.axis, a.preset, a.metric, region, a.follow_drift)
+    ref = cal["config"]
     configs = {"default": ref, "variant": {**ref, **changes}}
     specs = []
     for seed in (int(s) for s in a.seeds.split(",")):
@@ -110,6 +121,8 @@ def main() -> None:
         "metric": a.metric,
         "region": region,
         "variant": changes,
+        "calibration_fit": cal["fit"],
+        "default_config": ref,
         "default": _summary(rows, "default"),
         "variant_summary": _summary(rows, "variant"),
         "rows": rows,
@@ -124,13 +137,22 @@ def main() -> None:
         f"SIMULATION, axis {a.axis}, preset {a.preset}, {a.metric}/{region or 'image'}, "
         f"seeds {a.seeds}, {n} trials; variant {changes}"
     )
-    print(f"| arm | mean / median / worst ({unit}) | rotation mean / worst (deg) | positions |")
-    print("|---|---|---|---|")
+    if "drift" in cal["fit"]:
+        print(
+            f"calibration: drift {cal['fit']['drift'] * 1000:+.2f} +- "
+            f"{cal['fit']['drift_sd'] * 1000:.2f} um/s, in the default arm "
+            f"{ref['drift_mm_per_s'] * 1000:+.2f}"
+        )
+    print(
+        f"| arm | mean / median / worst ({unit}) | median signed | "
+        "rotation mean / worst (deg) | positions |"
+    )
+    print("|---|---|---|---|---|")
     for arm, s in (("default", result["default"]), ("variant", result["variant_summary"])):
         rot = f"{s['deg_mean_abs']:.2f} / {s['deg_worst']:.2f}" if "deg_mean_abs" in s else "-"
         print(
             f"| {arm} | {s['mean_abs']:.3f} / {s['median_abs']:.3f} / {s['worst']:.3f} | "
-            f"{rot} | {s['positions_mean']:.1f} |"
+            f"{s['median_signed']:+.3f} | {rot} | {s['positions_mean']:.1f} |"
         )
     print(f"variant closer in {better} of {n} pairs; wrote {out} ({result['wall_s']:.0f} s)")
 
