@@ -49,13 +49,16 @@ def test_calibrate_then_restore_on_small_sim(tmp_path):
     cfg_path = tmp_path / "cal.toml"
     res = invoke(
         "calibrate", "--preset", "small", "--offsets", "-2,-1,0,1,2", "--repeats", "2",
-        "-o", str(cfg_path), "--json",
+        "-o", str(cfg_path), "--follow-drift", "--json",
     )  # fmt: skip
     assert res.exit_code == 0, res.output
     summary = json.loads(res.stdout.strip().splitlines()[-1])
     assert summary["axis"] == "translation" and summary["e_max"] > 0
     cfg = RestoreConfig.from_toml(cfg_path)
     assert cfg.e_max == pytest.approx(summary["e_max"]) and cfg.width > 0
+    # a still plane: the sweeps' drift is within its noise, and none is handed on
+    assert abs(summary["fit"]["drift"]) < 3 * summary["fit"]["drift_sd"] < 0.01
+    assert cfg.drift_mm_per_s == summary["drift_mm_per_s"] and abs(cfg.drift_mm_per_s) < 0.002
     res = invoke(
         "restore", "--preset", "small", "--config", str(cfg_path), "--offset-mm", "2.0",
         "--seed", "3", "--json",
