@@ -26,13 +26,19 @@ import numpy as np
 
 
 def _reference(
-    axis: str, preset: str, metric: str, region: str | None, follow_drift: bool = False
+    axis: str,
+    preset: str,
+    metric: str,
+    region: str | None,
+    follow_drift: bool = False,
+    sim: dict | None = None,
 ) -> dict:
     from vibalign.control import RestoreConfig, calibrate
     from vibalign.control._benchmark import _placement
     from vibalign.hardware._worlds import sim_world
 
-    w = sim_world(seed=99_991, preset=preset, **_placement("inplane", 5.0, preset))
+    place = {**_placement("inplane", 5.0, preset), **(sim or {})}
+    w = sim_world(seed=99_991, preset=preset, **place)
     base = RestoreConfig(axis=axis, metric=metric, region=region)
     if region is not None or axis == "both":
         base = base.replace(pixel_mm=float(w.sim.imaging.pixel_mm[1]))
@@ -73,6 +79,18 @@ def _summary(rows: list[dict], arm: str) -> dict:
     return out
 
 
+def _pairs(items: list[str]) -> dict:
+    """``NAME=VALUE`` strings as a dict, each value read as JSON where it parses."""
+    out = {}
+    for item in items:
+        name, _, value = item.partition("=")
+        try:
+            out[name.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            out[name.strip()] = value
+    return out
+
+
 def main() -> None:
     from vibalign._json import json_safe
     from vibalign.control._benchmark import combined_specs, trial_specs
@@ -90,19 +108,18 @@ def main() -> None:
     ap.add_argument("--region", default="shaft", help="'shaft' or 'none' (the whole image)")
     ap.add_argument("--set", action="append", required=True, metavar="NAME=VALUE")
     ap.add_argument("--follow-drift", action="store_true", help="calibrate with follow_drift=True")
+    ap.add_argument(
+        "--sim", action="append", default=[], metavar="NAME=VALUE",
+        help="simulator setting over the preset, for the reference and every trial world "
+        "(other nuisance levels, e.g. breathing_amplitude_mm=0.3)",
+    )  # fmt: skip
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--out", default="benchmarks/results/paired_setting.json")
     a = ap.parse_args()
     region = None if a.region == "none" else a.region
-    changes = {}
-    for item in a.set:
-        name, _, value = item.partition("=")
-        try:
-            changes[name.strip()] = json.loads(value)
-        except json.JSONDecodeError:
-            changes[name.strip()] = value
+    changes, sim = _pairs(a.set), _pairs(a.sim)
     t0 = time.perf_counter()
-    cal = _reference(a.axis, a.preset, a.metric, region, a.follow_drift)
+    cal = _reference(a.axis, a.preset, a.metric, region, a.follow_drift, sim)
     ref = cal["config"]
     configs = {"default": ref, "variant": {**ref, **changes}}
     specs = []
@@ -111,6 +128,8 @@ def main() -> None:
             specs += combined_specs(a.trials or 10, seed=seed, preset=a.preset)
         else:
             specs += trial_specs(a.trials or 1, seed=seed, preset=a.preset, axes=(a.axis,))
+    for spec in specs:
+        spec["overrides"] = {**spec["overrides"], **sim}
     n = len(specs)
     rows = list(map_tasks(run_pair, [a.axis] * n, specs, [configs] * n, workers=a.workers))
     result = {
@@ -121,6 +140,7 @@ def main() -> None:
         "metric": a.metric,
         "region": region,
         "variant": changes,
+        "sim": sim,
         "calibration_fit": cal["fit"],
         "default_config": ref,
         "default": _summary(rows, "default"),
@@ -135,7 +155,7 @@ def main() -> None:
     better = sum(abs(r["variant"]["error"]) < abs(r["default"]["error"]) for r in rows)
     print(
         f"SIMULATION, axis {a.axis}, preset {a.preset}, {a.metric}/{region or 'image'}, "
-        f"seeds {a.seeds}, {n} trials; variant {changes}"
+        f"seeds {a.seeds}, {n} trials; variant {changes}; simulator {sim or 'as the preset'}"
     )
     if "drift" in cal["fit"]:
         print(
