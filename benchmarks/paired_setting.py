@@ -152,7 +152,8 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(json_safe(result), indent=1))
     unit = "deg" if a.axis == "rotation" else "mm"
-    better = sum(abs(r["variant"]["error"]) < abs(r["default"]["error"]) for r in rows)
+    gaps = [abs(r["variant"]["error"]) - abs(r["default"]["error"]) for r in rows]
+    better, worse = sum(g < 0 for g in gaps), sum(g > 0 for g in gaps)
     print(
         f"SIMULATION, axis {a.axis}, preset {a.preset}, {a.metric}/{region or 'image'}, "
         f"seeds {a.seeds}, {n} trials; variant {changes}; simulator {sim or 'as the preset'}"
@@ -174,7 +175,10 @@ def main() -> None:
             f"| {arm} | {s['mean_abs']:.3f} / {s['median_abs']:.3f} / {s['worst']:.3f} | "
             f"{s['median_signed']:+.3f} | {rot} | {s['positions_mean']:.1f} |"
         )
-    print(f"variant closer in {better} of {n} pairs; wrote {out} ({result['wall_s']:.0f} s)")
+    print(
+        f"of {n} pairs: {n - better - worse} end the same, {better} closer with the variant, "
+        f"{worse} with the default; wrote {out} ({result['wall_s']:.0f} s)"
+    )
 
 
 if __name__ == "__main__":
