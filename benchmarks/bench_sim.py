@@ -9,7 +9,8 @@ be shared.  Writes ``benchmarks/results/sim.json``.
 ``--baseline-src DIR`` measures another version of the code side by side: each round
 runs this benchmark once in a subprocess on ``DIR`` (e.g. ``/work/main/src``) and once
 on this checkout's ``src``, alternately, and reports the medians over the rounds and
-their ratios (the simulator's kernels follow ``VIBALIGN_SIM_KERNELS`` in both).
+their ratios (the simulator's kernels follow ``VIBALIGN_SIM_KERNELS`` in both, and where
+new poses are rendered ``VIBALIGN_SIM_DEVICE``: ``cuda`` for the GPU path).
 
     .venv/bin/python benchmarks/bench_sim.py [--reps 10]
     .venv/bin/python benchmarks/bench_sim.py --reps 5 --rounds 3 --baseline-src ../main/src
@@ -127,6 +128,7 @@ def side_by_side(baseline: Path, reps: int, rounds: int) -> dict:
         "baseline_src": str(baseline),
         "this_src": str(here),
         "kernels": os.environ.get("VIBALIGN_SIM_KERNELS", "numpy"),
+        "device": os.environ.get("VIBALIGN_SIM_DEVICE", "cpu"),
         "load_average_before": load_before,
         "load_average_after": load_after,
     }
@@ -179,6 +181,7 @@ def main(argv=None) -> int:
                 "python": platform.python_version(),
                 "numpy": np.__version__,
                 "kernels": os.environ.get("VIBALIGN_SIM_KERNELS", "numpy"),
+                "device": os.environ.get("VIBALIGN_SIM_DEVICE", "cpu"),
             },
             indent=2,
         )

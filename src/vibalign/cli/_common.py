@@ -125,25 +125,49 @@ SimKernelsOption = Annotated[
 ]
 
 
-def use_sim_kernels(mode: str | None) -> None:
-    """Select the simulator's kernels for this process and the worker processes it starts.
+SimDeviceOption = Annotated[
+    str | None,
+    typer.Option(
+        "--sim-device",
+        help="Where the simulator renders new poses: cpu (the default) or cuda (the tissue "
+        "splat and FFTs on a GPU through CuPy: pip install cupy-cuda12x); for this run and "
+        "the local workers it starts (remote Dask workers need VIBALIGN_SIM_DEVICE set).",
+    ),
+]
 
-    The choice travels as the ``VIBALIGN_SIM_KERNELS`` environment variable, which spawned
-    pool workers and a local Dask cluster inherit.  ``None`` leaves the environment as it is.
+
+def use_sim_kernels(mode: str | None, *, device: str | None = None) -> None:
+    """Select the simulator's kernels (and device) for this process and the worker
+    processes it starts.
+
+    The choices travel as the ``VIBALIGN_SIM_KERNELS`` and ``VIBALIGN_SIM_DEVICE``
+    environment variables, which spawned pool workers and a local Dask cluster inherit.
+    ``None`` leaves the environment as it is.
     """
-    if mode is None:
-        return
+    from ..sim._device import ENV_VAR as DEVICE_VAR
+    from ..sim._device import sim_array_module
     from ..sim._kernels import ENV_VAR, kernels
 
-    if mode not in ("numpy", "numba", "auto"):
-        raise InputError(f"--sim-kernels: use numpy, numba or auto, got {mode!r}")
-    previous = os.environ.get(ENV_VAR)
-    os.environ[ENV_VAR] = mode
+    if mode is not None:
+        if mode not in ("numpy", "numba", "auto"):
+            raise InputError(f"--sim-kernels: use numpy, numba or auto, got {mode!r}")
+        # fails here, with the install hint, when numba is asked for and missing
+        _set_checked(ENV_VAR, mode, kernels)
+    if device is not None:
+        if device.strip().lower() not in ("cpu", "cuda"):
+            raise InputError(f"--sim-device: use cpu or cuda, got {device!r}")
+        _set_checked(DEVICE_VAR, device.strip().lower(), sim_array_module)
+
+
+def _set_checked(name: str, value: str, check) -> None:
+    """Set environment variable ``name``, and put it back if ``check()`` fails."""
+    previous = os.environ.get(name)
+    os.environ[name] = value
     try:
-        kernels()  # fails here, with the install hint, when numba is asked for and missing
+        check()
     except VibalignError:
         if previous is None:
-            del os.environ[ENV_VAR]
+            del os.environ[name]
         else:
-            os.environ[ENV_VAR] = previous
+            os.environ[name] = previous
         raise

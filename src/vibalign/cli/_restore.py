@@ -16,6 +16,7 @@ from ._common import (
     MotionOption,
     NormaliseOption,
     RegionOption,
+    SimDeviceOption,
     SimKernelsOption,
     echo_json,
     fail,
@@ -491,11 +492,12 @@ def register(app: typer.Typer) -> None:
         metric: BenchMetricOption = "paper",
         region: RegionOption = None,
         sim_kernels: SimKernelsOption = None,
+        sim_device: SimDeviceOption = None,
     ) -> None:
         """The paper's protocol (1-3 mm, 2.5-12.5°, both signs) in simulation."""
         from ..control._benchmark import format_table, run_paper_benchmark
 
-        use_sim_kernels(sim_kernels)
+        use_sim_kernels(sim_kernels, device=sim_device)
 
         result = run_paper_benchmark(
             trials=trials,
@@ -545,11 +547,12 @@ def register(app: typer.Typer) -> None:
         metric: BenchMetricOption = "paper",
         region: RegionOption = None,
         sim_kernels: SimKernelsOption = None,
+        sim_device: SimDeviceOption = None,
     ) -> None:
         """Unknown combined offsets (|d| <= 3 mm, |theta| <= 12.5 deg) in simulation."""
         from ..control._benchmark import run_combined_benchmark
 
-        use_sim_kernels(sim_kernels)
+        use_sim_kernels(sim_kernels, device=sim_device)
 
         result = run_combined_benchmark(
             trials=trials,

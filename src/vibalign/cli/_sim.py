@@ -11,7 +11,7 @@ import numpy as np
 import typer
 
 from .._errors import InputError
-from ._common import SimKernelsOption, echo_json, use_sim_kernels, user_errors
+from ._common import SimDeviceOption, SimKernelsOption, echo_json, use_sim_kernels, user_errors
 
 __all__ = ["register", "simulate", "sweep"]
 
@@ -117,6 +117,7 @@ def sweep(
         ),
     ] = None,
     sim_kernels: SimKernelsOption = None,
+    sim_device: SimDeviceOption = None,
 ) -> None:
     """Attenuation curve E_avg(offset) over seeds, with Fig. 3- and Fig. 2-like pictures."""
     from ..control._parallel import check_scheduler, map_tasks
@@ -139,7 +140,7 @@ def sweep(
     if workers < 1:
         raise InputError(f"--workers must be at least 1, got {workers}")
     scheduler = check_scheduler(scheduler)
-    use_sim_kernels(sim_kernels)
+    use_sim_kernels(sim_kernels, device=sim_device)
     offsets = start + step * np.arange(n)
     options = {"axis": axis, "offsets": offsets, "frames": frames, "preset": preset}
     seed_list = list(range(seeds))

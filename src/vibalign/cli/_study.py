@@ -10,7 +10,14 @@ from typing import Annotated
 import typer
 
 from .._errors import InputError
-from ._common import SimKernelsOption, echo_json, progress_log, use_sim_kernels, user_errors
+from ._common import (
+    SimDeviceOption,
+    SimKernelsOption,
+    echo_json,
+    progress_log,
+    use_sim_kernels,
+    user_errors,
+)
 
 __all__ = ["register", "study"]
 
@@ -48,6 +55,7 @@ def study(
         bool, typer.Option("--json", help="Print one JSON object (settings and statistics).")
     ] = False,
     sim_kernels: SimKernelsOption = None,
+    sim_device: SimDeviceOption = None,
 ) -> None:
     """Final error and positions of the paper protocol for every combination of settings."""
     from ..control._study import format_study, parse_params, plot_study, run_study
@@ -61,7 +69,7 @@ def study(
         raise InputError(f"--trials must be at least 1, got {trials}")
     if workers < 1:
         raise InputError(f"--workers must be at least 1, got {workers}")
-    use_sim_kernels(sim_kernels)
+    use_sim_kernels(sim_kernels, device=sim_device)
     result = run_study(
         grid,
         trials=trials,

@@ -9,6 +9,7 @@ import numpy as np
 import scipy.fft
 
 from ..energy._core import fft_workers
+from ._device import array_namespace
 
 __all__ = [
     "add_cell_moments",
@@ -189,20 +190,24 @@ def splat_cells(cell, fr, fc, values, shape) -> np.ndarray:
     return combine_cell_moments(moments, k, shape)
 
 
-def add_cell_moments(moments, cell, fr, fc, values, cells: int) -> None:
+def add_cell_moments(moments, cell, fr, fc, values, cells: int, *, scatter=None) -> None:
     """Accumulate the four moments of :func:`splat_cells` of some points into ``moments``.
 
     ``moments`` is ``(4, K * cells)`` complex64; calling this for consecutive runs of the
     points adds them in the same order as one call for all (the same sums, bit for bit).
+    ``scatter(target, idx, values)`` replaces ``numpy.add.at`` (the GPU path's
+    :func:`vibalign.sim._device.scatter_add`; the arrays are then all of its module).
     """
     k = values.shape[0]
-    idx = (np.arange(k)[:, None] * cells + np.asarray(cell)).ravel()
+    if scatter is None:
+        scatter = np.add.at  # unbuffered, and faster than bincount (numpy >= 1.25)
+        cell = np.asarray(cell)
+    idx = (array_namespace(cell).arange(k)[:, None] * cells + cell).ravel()
     v_r = values * fr
-    # unbuffered, and faster than bincount (numpy >= 1.25)
-    np.add.at(moments[0], idx, values.ravel())
-    np.add.at(moments[1], idx, v_r.ravel())
-    np.add.at(moments[2], idx, (values * fc).ravel())
-    np.add.at(moments[3], idx, (v_r * fc).ravel())
+    scatter(moments[0], idx, values.ravel())
+    scatter(moments[1], idx, v_r.ravel())
+    scatter(moments[2], idx, (values * fc).ravel())
+    scatter(moments[3], idx, (v_r * fc).ravel())
 
 
 def combine_cell_moments(moments, k: int, shape) -> np.ndarray:

@@ -21,6 +21,7 @@ from ._config import (
     SceneConfig,
     split_overrides,
 )
+from ._device import array_namespace, fft2, ifft2, scatter_add, sim_array_module, to_host
 from ._imaging import (
     add_cell_moments,
     barycentric_weights,
@@ -56,14 +57,15 @@ def _carrier(phase: np.ndarray) -> np.ndarray:
     float64 and then evaluated in float32: numpy's float32 ``cos``/``sin`` are
     vectorised, its float64 ones are not (10x slower measured); the result differs from
     float64 evaluation by about 2e-7 (the float32 rounding of the reduced phase)."""
+    xp = array_namespace(phase)  # numpy, or CuPy on the GPU path (sim/_device.py)
     if phase.dtype == np.float64:
-        turns = np.rint(phase * (1.0 / _TWO_PI))
+        turns = xp.rint(phase * (1.0 / _TWO_PI))
         turns *= _TWO_PI
-        phase = np.subtract(phase, turns, dtype=np.float64).astype(np.float32)
-    out = np.empty(phase.shape, np.complex64)
-    np.cos(phase, out=out.real)
-    np.sin(phase, out=out.imag)
-    np.negative(out.imag, out=out.imag)
+        phase = xp.subtract(phase, turns, dtype=np.float64).astype(np.float32)
+    out = xp.empty(phase.shape, np.complex64)
+    xp.cos(phase, out=out.real)
+    xp.sin(phase, out=out.imag)
+    xp.negative(out.imag, out=out.imag)
     return out
 
 
@@ -143,6 +145,8 @@ class SimWorld:
         self._speckle_rms = 1.0
         self._needle_gain = 1.0
         self._kernels = kernels()  # None: the numpy path
+        self._xp = sim_array_module()  # None: new poses rendered on the CPU
+        self._H_device = None if self._xp is None else self._xp.asarray(self._H)
         self._calibrate()
         self.robot = SimProbeRobot(self)
         self.source = SimFrameSource(self)
@@ -301,25 +305,42 @@ class SimWorld:
             grids = self._splat_all(
                 rotation, position, phis, tissue, needle, phi_ref, exact, reference
             )
-        # in place: the grids and their spectra are not used again
-        spec = scipy.fft.fft2(grids, axes=(1, 2), workers=fft_workers(), overwrite_x=True)
-        spec *= self._H[None]
-        iq = scipy.fft.ifft2(spec, axes=(1, 2), workers=fft_workers(), overwrite_x=True)
-        iq = iq.astype(np.complex64, copy=False)
+        if self._on_device(exact, reference):
+            spec = fft2(self._xp, grids)
+            spec *= self._H_device[None]
+            iq = to_host(ifft2(self._xp, spec).astype(np.complex64, copy=False))
+        else:
+            # in place: the grids and their spectra are not used again
+            spec = scipy.fft.fft2(grids, axes=(1, 2), workers=fft_workers(), overwrite_x=True)
+            spec *= self._H[None]
+            iq = scipy.fft.ifft2(spec, axes=(1, 2), workers=fft_workers(), overwrite_x=True)
+            iq = iq.astype(np.complex64, copy=False)
         if padded:
             return iq
         return np.ascontiguousarray(iq[:, mz : mz + h, mx : mx + w])
 
+    def _on_device(self, exact: bool, reference: bool) -> bool:
+        """This render's tissue splat and FFTs run on the GPU (``VIBALIGN_SIM_DEVICE``);
+        the exact-beam and reference paths, kept to test the fast one, stay on the CPU."""
+        return self._xp is not None and not exact and not reference
+
     def _splat_all(self, rotation, position, phis, tissue, needle, phi_ref, exact, reference):
-        """The splat grids ``(K, Hp, Wp)`` of the tissue and the needle."""
+        """The splat grids ``(K, Hp, Wp)`` of the tissue and the needle (on the GPU for
+        the device path: the needle's few reflectors are splatted on the CPU and added)."""
+        device = self._on_device(exact, reference)
         if tissue and not reference:
             grids = self._tissue_grids(rotation, position, phis, exact=exact)
         else:
             grids = np.zeros((len(phis), *self._padded), np.complex64)
             if tissue:
                 self._tissue_reference(grids, rotation, position, phis, exact=exact)
+        if device and not tissue:
+            grids = self._xp.asarray(grids)
         if needle:
-            self._needle_grids(grids, rotation, position, phis, phi_ref)
+            host = np.zeros((len(phis), *self._padded), np.complex64) if device else grids
+            self._needle_grids(host, rotation, position, phis, phi_ref)
+            if device:
+                grids += self._xp.asarray(host)
         return grids
 
     def _slab_bounds(self) -> tuple[float, float, float, float]:
@@ -619,14 +640,15 @@ class SimWorld:
         pts = self._tissue_points(rotation, position, phis)
         k = len(phis)
         phi_ref = float(np.max(np.abs(phis))) if k else 0.0
-        out = np.zeros((k, hp, wp), np.complex64)
+        xp = self._xp if self._on_device(exact, False) else np
+        out = xp.zeros((k, hp, wp), np.complex64)
         for n, a, b in pts["groups"]:
-            sub = {name: v[..., a:b] for name, v in pts.items() if name != "groups"}
+            sub = {name: xp.asarray(v[..., a:b]) for name, v in pts.items() if name != "groups"}
             if n >= k:
                 out += self._tissue_at(sub, phis, exact=exact)
                 continue
             g = self._tissue_at(sub, phi_ref * chebyshev_nodes(n), exact=exact)
-            coef = barycentric_weights(phis / phi_ref, n).astype(np.complex64)
+            coef = xp.asarray(barycentric_weights(phis / phi_ref, n).astype(np.complex64))
             out += (coef @ g.reshape(n, -1)).reshape(k, hp, wp)
         return out
 
@@ -644,7 +666,8 @@ class SimWorld:
         k = len(phis)
         n_pts = pts["gain"].shape[-1]
         large = self.scene.coupling * float(np.max(np.abs(phis), initial=0.0)) > 0.3
-        if self._kernels is not None and not exact:
+        device = self._on_device(exact, False)
+        if self._kernels is not None and not exact and not device:
             dz, dx = self._px
             grids = np.zeros((k, hp * wp), np.complex64)
             self._kernels.splat_nodes(
@@ -653,14 +676,18 @@ class SimWorld:
                 np.float32(1.0 / dz), np.float32(1.0 / dx), wp, large,
             )  # fmt: skip
             return grids.reshape(k, hp, wp)
-        moments = np.zeros((4, k * hp * wp), np.complex64)
+        xp = self._xp if device else np
+        moments = xp.zeros((4, k * hp * wp), np.complex64)
         moving = bool(np.any(phis != 0.0))
-        phis32 = phis.astype(np.float32)[:, None]
-        step = self._SPLAT_CHUNK
-        for a in range(0, n_pts, step):
+        phis32 = xp.asarray(phis.astype(np.float32)[:, None])
+        # the GPU takes all points at once: its cache is not the CPU's
+        step = n_pts if device else self._SPLAT_CHUNK
+        for a in range(0, n_pts, max(step, 1)):
             sub = {name: v[..., a : a + step] for name, v in pts.items()}
             cell, fr, fc, vals = self._moved_points(sub, phis32, exact, large, moving)
-            add_cell_moments(moments, cell, fr, fc, vals, hp * wp)
+            add_cell_moments(
+                moments, cell, fr, fc, vals, hp * wp, scatter=scatter_add if device else None
+            )
         return combine_cell_moments(moments, k, (hp, wp))
 
     def _moved_points(self, pts: dict, phis32, exact: bool, large: bool, moving: bool):
@@ -675,8 +702,9 @@ class SimWorld:
         sb = beta * (np.float32(1.0) - b2 * np.float32(1.0 / 6.0))
         cb = b2 * (b2 * np.float32(1.0 / 24.0) - np.float32(0.5))
         if large:
-            cb = np.cos(beta) - np.float32(1.0)  # a large turn: the exact functions
-            sb = np.sin(beta)
+            xp = array_namespace(beta)
+            cb = xp.cos(beta) - np.float32(1.0)  # a large turn: the exact functions
+            sb = xp.sin(beta)
         rho, tang = pts["rho"], pts["tang"]
         d_x = cb * rho[0] + sb * tang[0]
         d_y = cb * rho[1] + sb * tang[1]
@@ -690,8 +718,8 @@ class SimWorld:
         # a displaced point may cross into the next cell (by under a pixel): move its cell
         fr = pts["fr"] + d_z * np.float32(1.0 / dz)
         fc = pts["fc"] + d_x * np.float32(1.0 / dx)
-        step_r = np.floor(fr)
-        step_c = np.floor(fc)
+        step_r = array_namespace(fr).floor(fr)
+        step_c = array_namespace(fc).floor(fc)
         fr -= step_r
         fc -= step_c
         cell = pts["cell"] + (step_r * self._padded[1] + step_c).astype(np.int64)
