@@ -344,3 +344,29 @@ def test_flank_strategy_leaves_a_bump_when_a_flank_finds_more_energy():
     assert abs(final) < 1.0
     assert any(c.note == "resume seek" for c in commands)
     assert all(abs(c.move) <= 5.0 + 1e-9 for c in commands)
+
+
+def test_flank_reuse_trades_windows_for_the_flanks_lever_arm():
+    """A looser reuse radius serves a flank from a window already measured farther from
+    its target: never more windows, fewer on some starts, still on the peak."""
+    offsets = [-3.0, -2.5, -2.0, -1.5, -1.0, 1.0, 1.5, 2.0, 2.5, 3.0]
+    n_tight, n_loose = [], []
+    for o in offsets:
+        tight = drive(
+            GAUSS, o, RestoreConfig(strategy="flank", e_max=1.01, width=1.5, flank_reuse=0.0)
+        )
+        loose = drive(
+            GAUSS, o, RestoreConfig(strategy="flank", e_max=1.01, width=1.5, flank_reuse=0.6)
+        )
+        assert tight[1] == loose[1] == "converged"
+        assert abs(tight[0]) < 0.05 and abs(loose[0]) < 0.1
+        n_tight.append(len(tight[2]))
+        n_loose.append(len(loose[2]))
+    assert all(a <= b for a, b in zip(n_loose, n_tight, strict=True))
+    assert sum(n_loose) < sum(n_tight)
+
+
+@pytest.mark.parametrize("bad", [-0.1, 1.0])
+def test_flank_reuse_is_a_fraction_below_one(bad):
+    with pytest.raises(ConfigError, match="flank_reuse"):
+        RestoreConfig(flank_reuse=bad)

@@ -144,6 +144,10 @@ class RestoreConfig(Settings):
     flank : float or None
         Distance of the two flank probes from the estimated centre (strategy "flank");
         default 2 mm / 10 deg.
+    flank_reuse : float
+        Strategy "flank": a window already measured within this fraction of the flank
+        distance of a flank's target serves as that flank (no new window); 0.3 keeps a
+        reused flank's lever arm within 30 % of the designed one.
     refine_iterations : int
         Maximum parabolic refinements (strategy "refine").
     max_iterations : int
@@ -316,6 +320,7 @@ class RestoreConfig(Settings):
     refine_iterations: Annotated[int, Field(ge=0)] = 2
     width: _Positive | None = None
     flank: Annotated[_Positive | None, _axis_default("flank")] = None
+    flank_reuse: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.3
     max_iterations: Annotated[int, Field(ge=3)] = 30
     max_wall_s: _Positive = 300.0
     vibration_hz: _Positive = 2.0

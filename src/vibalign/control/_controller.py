@@ -639,8 +639,8 @@ def _step(state: ControllerState, obs: Observation, history) -> tuple[Controller
 def _flank_step(base, state, obs, history, center: float, refinements: int):
     """Measure both flanks ``center -+ flank``, then move to their centre of symmetry.
 
-    A flank already measured within 30 % of the flank distance of its target is reused,
-    so a refinement that hardly moves the centre costs no new position.
+    A flank already measured within ``flank_reuse`` (30 %) of the flank distance of its
+    target is reused, so a refinement that hardly moves the centre costs no new position.
     """
     cfg = base.config
     p = obs.position
@@ -652,7 +652,7 @@ def _flank_step(base, state, obs, history, center: float, refinements: int):
         return moved
     found, missing = [], []
     for target in (center - d, center + d):
-        near = [h for h in history if abs(h[0] - target) <= 0.3 * d]
+        near = [h for h in history if abs(h[0] - target) <= cfg.flank_reuse * d]
         if near:
             found.append(min(near, key=lambda h: abs(h[0] - target)))
         else:
