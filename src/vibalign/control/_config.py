@@ -28,7 +28,6 @@ _AXIS_DEFAULTS: dict[Axis, dict[str, float]] = {
         "max_step": 2.0,
         "flank": 2.0,
         "peak_tolerance": 0.1,
-        "flank_reuse": 0.3,
     },
     Axis.ROTATION: {
         "probe_step": 2.5,
@@ -37,7 +36,6 @@ _AXIS_DEFAULTS: dict[Axis, dict[str, float]] = {
         "max_step": 5.0,
         "flank": 10.0,
         "peak_tolerance": 0.5,
-        "flank_reuse": 0.3,
     },
     # axis "both": the one-unit fields are the translation's (mm); the rotation has its
     # own named fields (rotation_probe_step, rotation_flank, rotation_tolerance)
@@ -48,7 +46,6 @@ _AXIS_DEFAULTS: dict[Axis, dict[str, float]] = {
         "max_step": 2.0,
         "flank": 1.5,
         "peak_tolerance": 0.25,
-        "flank_reuse": 0.3,  # unused: axis "both" has no flank strategy
     },
 }
 
@@ -147,12 +144,12 @@ class RestoreConfig(Settings):
     flank : float or None
         Distance of the two flank probes from the estimated centre (strategy "flank");
         default 2 mm / 10 deg.
-    flank_reuse : float or None
+    flank_reuse : float
         Strategy "flank": a window already measured within this fraction of the flank
-        distance of a flank's target serves as that flank (no new window). 0.3 on both
-        axes; 0.4 on translation took about 0.8 windows a run fewer at 0.005 mm more
-        mean error on clean simulated tissue, but lost more runs where the landscape is
-        noisy (docs/results.md, "Reusing a flank"), and 0.5 cost rotation accuracy.
+        distance of a flank's target serves as that flank (no new window). 0.3; 0.4 on
+        translation took about 0.8 windows a run fewer at 0.005 mm more mean error on
+        clean simulated tissue, but lost more runs where the landscape is noisy
+        (docs/results.md, "Reusing a flank"), and 0.5 cost rotation accuracy.
     refine_iterations : int
         Maximum parabolic refinements (strategy "refine").
     max_iterations : int
@@ -325,10 +322,7 @@ class RestoreConfig(Settings):
     refine_iterations: Annotated[int, Field(ge=0)] = 2
     width: _Positive | None = None
     flank: Annotated[_Positive | None, _axis_default("flank")] = None
-    flank_reuse: Annotated[
-        Annotated[float, Field(ge=0.0, lt=1.0)] | None,
-        Field(description="left out: 0.3 (per axis, like the steps)"),
-    ] = None
+    flank_reuse: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.3
     max_iterations: Annotated[int, Field(ge=3)] = 30
     max_wall_s: _Positive = 300.0
     vibration_hz: _Positive = 2.0

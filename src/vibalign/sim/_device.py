@@ -26,7 +26,7 @@ import scipy.fft
 
 from .._errors import ConfigError, InputError
 from ..energy._core import fft_workers
-from ..energy._xp import array_module, check_device, to_host
+from ..energy._xp import array_module, check_device
 
 __all__ = [
     "ENV_VAR",
@@ -35,7 +35,6 @@ __all__ = [
     "ifft2",
     "scatter_add",
     "sim_array_module",
-    "to_host",
 ]
 
 #: Environment variable choosing where new poses are rendered: "cpu" (default) or "cuda".

@@ -11,7 +11,8 @@ import scipy.fft
 
 from .._errors import ConfigError, InputError
 from .._types import FrameBatch, Pose
-from ..energy._core import _one_blas_thread, fft_workers
+from ..energy._core import _one_blas_thread
+from ..energy._xp import to_host
 from ._beam import ElevationBeam
 from ._config import (
     PRESETS,
@@ -21,7 +22,7 @@ from ._config import (
     SceneConfig,
     split_overrides,
 )
-from ._device import array_namespace, fft2, ifft2, scatter_add, sim_array_module, to_host
+from ._device import array_namespace, fft2, ifft2, scatter_add, sim_array_module
 from ._imaging import (
     add_cell_moments,
     barycentric_weights,
@@ -305,16 +306,12 @@ class SimWorld:
             grids = self._splat_all(
                 rotation, position, phis, tissue, needle, phi_ref, exact, reference
             )
-        if self._on_device(exact, reference):
-            spec = fft2(self._xp, grids)
-            spec *= self._H_device[None]
-            iq = to_host(ifft2(self._xp, spec).astype(np.complex64, copy=False))
-        else:
-            # in place: the grids and their spectra are not used again
-            spec = scipy.fft.fft2(grids, axes=(1, 2), workers=fft_workers(), overwrite_x=True)
-            spec *= self._H[None]
-            iq = scipy.fft.ifft2(spec, axes=(1, 2), workers=fft_workers(), overwrite_x=True)
-            iq = iq.astype(np.complex64, copy=False)
+        device = self._on_device(exact, reference)
+        xp, psf = (self._xp, self._H_device) if device else (np, self._H)
+        # in place where the module allows: the grids and their spectra are not used again
+        spec = fft2(xp, grids)
+        spec *= psf[None]
+        iq = to_host(ifft2(xp, spec).astype(np.complex64, copy=False))
         if padded:
             return iq
         return np.ascontiguousarray(iq[:, mz : mz + h, mx : mx + w])
