@@ -544,3 +544,39 @@ def test_numba_kernels_agree_with_the_numpy_path(monkeypatch):
     diff = np.abs(f1.astype(int) - f0.astype(int))
     assert diff.max() <= 1 and np.mean(diff > 0) < 1e-3
     assert c1 == pytest.approx(c0, abs=1e-3)
+
+
+def test_compiled_log_is_within_float32_rounding():
+    """The frame kernel's ln (from the float's bits) is within 3 float32 ulps of the exact
+    value (numpy's float32 log: about 2), over the powers the imaging chain meets."""
+    pytest.importorskip("numba")
+    from vibalign.sim import _numba_kernels as k
+
+    rng = np.random.default_rng(3)
+    p = np.exp(rng.uniform(np.log(1e-30), np.log(1e12), 50_000)).astype(np.float32)
+    p[:4] = (1.0, 2.0, np.float32(np.sqrt(2.0)), np.float32(1e-30))
+    out = np.empty_like(p)
+    mant = np.empty(p.size, np.int32)
+    k._ln_row(out, p.view(np.int32), mant, mant.view(np.float32))
+    exact = np.log(p.astype(np.float64))
+    ulp = np.spacing(np.abs(exact).astype(np.float32)).astype(np.float64)
+    ours = np.abs(out - exact) / ulp
+    assert ours.max() <= 3.0
+    assert np.mean(ours > 1.0) < 0.05  # mostly correctly rounded
+    assert out[0] == 0.0 and abs(out[1] - np.log(2.0)) < 1e-7
+
+
+def test_numba_kernels_agree_under_rigid_motion(monkeypatch):
+    """With breathing the frames come from the IQ stack (the fused kernel's other path):
+    still the numpy path's grey levels within float32 rounding."""
+    pytest.importorskip("numba")
+    from vibalign.sim import _kernels
+
+    frames = {}
+    for mode in ("numpy", "numba"):
+        monkeypatch.setenv(_kernels.ENV_VAR, mode)
+        w = SimWorld.create(seed=5, preset="small", offset_mm=0.4, breathing_amplitude_mm=0.3)
+        assert w.nuisance.any_rigid_motion
+        frames[mode] = w.source.acquire(12).frames
+    diff = np.abs(frames["numba"].astype(int) - frames["numpy"].astype(int))
+    assert diff.max() <= 1 and np.mean(diff > 0) < 1e-3

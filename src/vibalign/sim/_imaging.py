@@ -19,6 +19,7 @@ __all__ = [
     "fourier_shift",
     "log_compress",
     "log_constants",
+    "mix_nodes",
     "node_groups",
     "nodes_needed",
     "psf_transfer",
@@ -102,6 +103,33 @@ def node_groups(phase_swing_rad, n_max: int, *, tol: float = 1e-3, levels=(3, 5)
         limit = 2.0 * (tol * math.factorial(n) / 2.0) ** (1.0 / n)
         out[swing < limit] = n
     return out
+
+
+def mix_nodes(coef, nodes):
+    """Images at other angles from node images: ``coef @ nodes`` with real weights.
+
+    Parameters
+    ----------
+    coef : (T, K) ndarray of float
+        Interpolation weights (:func:`barycentric_weights`), real.
+    nodes : (K, ...) ndarray of complex64
+        Node images (numpy or CuPy).
+
+    Returns
+    -------
+    out : (T, ...) ndarray of complex64
+
+    Notes
+    -----
+    The weights are real, so the product runs as a real one over the images' real and
+    imaginary parts side by side (a complex64 image viewed as float32 pairs): half the
+    multiplications of a complex product, whose imaginary weights are all zero.
+    """
+    xp = array_namespace(nodes)
+    k = nodes.shape[0]
+    flat = xp.ascontiguousarray(nodes).reshape(k, -1).view(np.float32)
+    out = xp.asarray(np.asarray(coef, np.float32)) @ flat
+    return out.view(np.complex64).reshape((out.shape[0], *nodes.shape[1:]))
 
 
 def psf_transfer(shape, pixel_mm, sigma_axial_mm, sigma_lateral_mm) -> np.ndarray:

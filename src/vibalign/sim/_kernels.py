@@ -10,16 +10,19 @@ numba installed (``pip install "vibalign[fast]"``) and ``VIBALIGN_SIM_KERNELS=nu
   thirty numpy passes;
 * the tissue splat at the Chebyshev nodes (shear displacement, beam and carrier update,
   bilinear splat), without the four moment grids of the numpy path;
-* the grey frames (noise, log compression, rounding): two passes per pixel around
-  numpy's vectorised ``log``.
+* the grey frames (node mixing, noise, log compression, rounding) in one pass over
+  rows of pixels, the ``(T, H, W)`` IQ stack never formed where no rigid motion
+  shifts the frames, and a vectorised series for the ``log``.
 
 They do the numpy path's arithmetic in the same precisions (float64 positions,
 float32 displacements and weights), but not always in the same order (the splat adds
 the four corners directly instead of combining moments; libm's float32 ``sin``/``cos``
-are not numpy's, and a carrier phase under 1 rad is a Taylor series), so the images
-agree to float32 rounding, not bit for bit (``tests/test_sim.py`` checks the agreement
-when numba is installed).  The kernels are compiled on first use and cached next to this
-file (numba's ``cache=True``); a new process loads them in about a second.
+are not numpy's, and a carrier phase under 1 rad is a Taylor series; the frames' log
+is within 3 ulps, not numpy's), so the images and grey levels agree to float32
+rounding (a grey level apart in under 0.1 % of pixels), not bit for bit
+(``tests/test_sim.py`` checks the agreement when numba is installed).  The kernels are
+compiled on first use and cached next to this file (numba's ``cache=True``); a new
+process loads them in about a second.
 """
 
 from __future__ import annotations

@@ -19,8 +19,8 @@ jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 # The geometry kernels let LLVM contract to FMA, reassociate, and assume finite values
 # (every input is finite by construction): 8 % less CPU per benchmark restoration,
 # measured (6 % without the finite-value flags), node images still within float32
-# rounding of numpy's.  The grey-level kernels keep IEEE arithmetic: they round as
-# numpy does, grey level for grey level.
+# rounding of numpy's.  The grey levels themselves keep IEEE arithmetic (the scaling,
+# clip and rounding of numpy's path); their log is a series within 3 ulps.
 _FASTMATH = True
 fast_jit = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath=_FASTMATH)
 
@@ -43,40 +43,32 @@ def probe_frame(xyz, s, position, rot, turned):
 def slab_setup(
     xyz, sel, position, rot, turned, ext_cut, row_scale, row_off, col_scale, col_off,
     hp, wp, table, bz0, bdz, bdy, extent, amp, gain, rho, tang, k2, level_of, n_levels,
+    keep, idx, qy32, qz32, g_out, rho_out, tang_out, base, b0, b1, cell, fr, fc,
 ):  # fmt: skip
     """Per candidate scatterer: the probe-frame cut and everything the splat needs.
 
-    Returns the kept count per node group (``level_of``: each box scatterer's group)
-    and, group by group, each group in candidate order: idx, qy, qz (float32), gain,
-    rho/tang (3, n) in the probe frame, base, b0, b1 (complex64), cell, fr, fc."""
+    Returns the kept count per node group (``level_of``: each box scatterer's group);
+    fills, group by group, each group in candidate order, the first entries of the
+    output arrays (at least as long as ``sel``; a workspace the caller keeps, as fresh
+    arrays of this size cost page faults on every pose): idx, qy, qz (float32), gain,
+    rho/tang (3, n) in the probe frame, base, b0, b1 (complex64), cell, fr, fc
+    (``keep``: scratch)."""
     n = sel.shape[0]
     nz, ny = table.shape
     # pass 1: the cut, and the size of each group
-    keep = np.zeros(n, np.bool_)
     counts = np.zeros(n_levels, np.int64)
     for j in range(n):
         s = sel[j]
         qx, qy, qz = probe_frame(xyz, s, position, rot, turned)
         rows = qz * row_scale + row_off
         cols = qx * col_scale + col_off
-        if abs(qy) <= ext_cut and rows >= 1 and rows < hp - 2 and cols >= 1 and cols < wp - 2:
-            keep[j] = True
+        inside = abs(qy) <= ext_cut and rows >= 1 and rows < hp - 2
+        keep[j] = inside and cols >= 1 and cols < wp - 2
+        if keep[j]:
             counts[level_of[s]] += 1
     start = np.zeros(n_levels, np.int64)
     for lv in range(1, n_levels):
         start[lv] = start[lv - 1] + counts[lv - 1]
-    idx = np.empty(n, np.int64)
-    qy32 = np.empty(n, np.float32)
-    qz32 = np.empty(n, np.float32)
-    g_out = np.empty(n, np.float32)
-    rho_out = np.empty((3, n), np.float32)
-    tang_out = np.empty((3, n), np.float32)
-    base = np.empty(n, np.complex64)
-    b0 = np.empty(n, np.complex64)
-    b1 = np.empty(n, np.complex64)
-    cell = np.empty(n, np.int64)
-    fr = np.empty(n, np.float32)
-    fc = np.empty(n, np.float32)
     two_pi = 2.0 * math.pi
     inv_two_pi = 1.0 / two_pi
     z_top = nz - 1.000001
@@ -140,7 +132,7 @@ def slab_setup(
         cell[m] = int(r0) * wp + int(c0)
         fr[m] = rows - r0
         fc[m] = cols - c0
-    return counts, idx, qy32, qz32, g_out, rho_out, tang_out, base, b0, b1, cell, fr, fc
+    return counts
 
 
 @fast_jit
@@ -210,38 +202,105 @@ def splat_nodes(
                 g[j + wp + 1] += vr * c
 
 
-@jit
-def noisy_power(power, iq, elec, er, ec):
-    """``max(|iq + noise|^2, 1e-30)`` of one frame, the noise a window of the scaled,
-    tiled pool field ``elec`` at corner ``(er, ec)``."""
-    h, w = iq.shape
-    tiny = f32(1e-30)
-    for r in range(h):
-        for c in range(w):
-            v = elec[er + r, ec + c] + iq[r, c]
-            p = v.real * v.real
-            p += v.imag * v.imag
-            power[r, c] = max(p, tiny)
+# the frame kernel's row loops: float32, fast-math so that LLVM vectorises them (the
+# grey levels themselves are computed with IEEE arithmetic, in grey_frames)
+_SQRT2_32 = f32(math.sqrt(2.0))
+_LN2_32 = f32(math.log(2.0))
+
+
+@fast_jit
+def _mix_row(acc, nodes_f, coef_t, r):
+    """``acc`` (2W,) = ``sum_k coef_t[k] nodes_f[k, r]`` (float32 pairs of a complex row)."""
+    n = acc.shape[0]
+    for j in range(n):
+        acc[j] = 0
+    for k in range(nodes_f.shape[0]):
+        ck = coef_t[k]
+        row = nodes_f[k, r]
+        for j in range(n):
+            acc[j] += ck * row[j]
+
+
+@fast_jit
+def _power_row(power, iq_f, noise_f):
+    """``max(|iq + noise|^2, 1e-30)`` of a row (float32 pairs of complex values)."""
+    for c in range(power.shape[0]):
+        a = iq_f[2 * c] + noise_f[2 * c]
+        b = iq_f[2 * c + 1] + noise_f[2 * c + 1]
+        power[c] = max(a * a + b * b, f32(1e-30))
+
+
+@fast_jit
+def _ln_row(out, bits, mant, mant_f):
+    """``ln`` of positive, normal float32 values given their bits ``bits``: the exponent
+    times ln 2 plus ``2 atanh((m - 1) / (m + 1))`` of the mantissa ``m`` taken in
+    [0.71, 1.42) (series to degree 11): within 3 float32 ulps of the exact value
+    (numpy's vectorised float32 ``log``: about 2; ``tests/test_sim.py``)."""
+    one = f32(1.0)
+    for c in range(bits.shape[0]):
+        mant[c] = (bits[c] & 0x7FFFFF) | 0x3F800000
+    for c in range(bits.shape[0]):
+        e = f32((bits[c] >> 23) - 127)
+        m = mant_f[c]
+        big = m > _SQRT2_32
+        m = m * f32(0.5) if big else m
+        e = e + one if big else e
+        q = (m - one) / (m + one)
+        q2 = q * q
+        odd = one + q2 * (f32(1 / 3) + q2 * (f32(1 / 5) + q2 * (f32(1 / 7) + q2 * (
+            f32(1 / 9) + q2 * f32(1 / 11)))))  # fmt: skip
+        out[c] = e * _LN2_32 + f32(2.0) * q * odd
 
 
 @jit
-def grey_levels(out, log_power, grab, gr, gc, has_grab, ln_to_db, ref_db, dr_db, scale):
-    """8-bit grey levels of one frame from ``ln(power)``: the log compression's
-    scaling and clip, the grabber noise window, rounding and clip (as numpy does)."""
-    h, w = log_power.shape
+def grey_frames(
+    out, mixed, coef, nodes_f, elec_f, e_pick, e_r, e_c, grab, g_pick, g_r, g_c, has_grab,
+    ln_to_db, ref_db, dr_db, scale,
+):  # fmt: skip
+    """8-bit frames ``out`` (T, H, W) from IQ images, row by row: the IQ row (``mixed``:
+    ``sum_k coef[t, k] nodes[k]`` from the node images, the ``(T, H, W)`` stack never
+    formed; else row ``t`` of an IQ stack), the electronic noise (a window of the scaled,
+    tiled pool field ``elec[e_pick[t]]`` at corner ``(e_r[t], e_c[t])``), the power, its
+    log compression, the frame-grabber noise, rounding and clip.  Complex arrays come
+    as float32 views (``nodes_f`` (K or T, H, 2W), ``elec_f`` (P, 2H, 4W)).
+
+    In blocks of rows, so that the node images' rows stay in the cache across all
+    frames."""
+    n_t = out.shape[0]
+    h, w = out.shape[1], out.shape[2]
     zero = f32(0.0)
     top = f32(255.0)
-    for r in range(h):
-        for c in range(w):
-            p = log_power[r, c] * ln_to_db
-            p -= ref_db
-            p += dr_db
-            p *= scale
-            p = min(max(p, zero), top)
-            if has_grab:
-                p += grab[gr + r, gc + c]
-            p = np.rint(p)
-            out[r, c] = np.uint8(min(max(p, zero), top))
+    acc = np.empty(2 * w, np.float32)
+    power = np.empty(w, np.float32)
+    bits = power.view(np.int32)
+    mant = np.empty(w, np.int32)
+    mant_f = mant.view(np.float32)
+    ln_p = np.empty(w, np.float32)
+    block = 8
+    for r0 in range(0, h, block):
+        r1 = min(h, r0 + block)
+        for t in range(n_t):
+            ef = elec_f[e_pick[t]]
+            gf = grab[g_pick[t]]
+            er, ec, gr, gc = e_r[t], e_c[t], g_r[t], g_c[t]
+            for r in range(r0, r1):
+                if mixed:
+                    _mix_row(acc, nodes_f, coef[t], r)
+                    _power_row(power, acc, ef[er + r, 2 * ec : 2 * (ec + w)])
+                else:
+                    _power_row(power, nodes_f[t, r], ef[er + r, 2 * ec : 2 * (ec + w)])
+                _ln_row(ln_p, bits, mant, mant_f)
+                o = out[t, r]
+                for c in range(w):
+                    g = ln_p[c] * ln_to_db
+                    g -= ref_db
+                    g += dr_db
+                    g *= scale
+                    g = min(max(g, zero), top)
+                    if has_grab:
+                        g += gf[gr + r, gc + c]
+                    g = np.rint(g)
+                    o[c] = np.uint8(min(max(g, zero), top))
 
 
 @fast_jit

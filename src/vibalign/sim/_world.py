@@ -31,6 +31,7 @@ from ._imaging import (
     fourier_shift,
     log_compress,
     log_constants,
+    mix_nodes,
     node_groups,
     nodes_needed,
     psf_transfer,
@@ -48,6 +49,11 @@ _BG_BAND_MM = (2.5, 5.0)  # in-plane distance band of the CNR background
 
 
 _TWO_PI = 2.0 * math.pi
+
+
+def _float_pairs(z: np.ndarray) -> np.ndarray:
+    """A complex64 array ``(..., W)`` as its float32 pairs ``(..., 2W)`` (a view)."""
+    return np.ascontiguousarray(z).view(np.float32)
 
 
 def _carrier(phase: np.ndarray) -> np.ndarray:
@@ -605,22 +611,43 @@ class SimWorld:
             levels, level_of = self._box_levels(box, k, phi_ref)
         else:
             levels, level_of = [k], self._no_levels(box)
-        counts, *arrays = self._kernels.slab_setup(
+        work = self._setup_workspace(sel.size)
+        counts = self._kernels.slab_setup(
             box["xyz"], sel, np.asarray(position, np.float64), np.asarray(rotation, np.float64),
             turned, im.elevation_extent_mm + 0.2, 1.0 / dz, -im.depth_range_mm[0] / dz + self._mz,
             1.0 / dx, 0.5 * im.width_mm / dx - 0.5 + self._mx, hp, wp, beam.table,
             float(beam.z[0]), float(beam._dz), float(beam._dy), beam.extent_mm,
             box["amp"], box["gain"], box["rho"], box["tang"], 2.0 * im.k0_per_mm,
-            level_of, len(levels),
+            level_of, len(levels), *work.values(),
         )  # fmt: skip
         bounds = np.cumsum([0, *counts.tolist()]).tolist()
-        names = ("idx", "qy", "qz", "gain", "rho", "tang", "base", "b0", "b1", "cell", "fr", "fc")
-        pts = {name: v[..., : bounds[-1]] for name, v in zip(names, arrays, strict=True)}
-        del pts["idx"]
+        pts = {name: work[name][..., : bounds[-1]] for name, _, _ in self._SETUP_FIELDS[2:]}
         pts["groups"] = [
             (n, bounds[i], bounds[i + 1]) for i, n in enumerate(levels) if bounds[i + 1] > bounds[i]
         ]
         return pts
+
+    # the compiled slab set-up's outputs, in its argument order (keep and idx: scratch)
+    _SETUP_FIELDS = (
+        ("keep", np.bool_, ()), ("idx", np.int64, ()), ("qy", np.float32, ()),
+        ("qz", np.float32, ()), ("gain", np.float32, ()), ("rho", np.float32, (3,)),
+        ("tang", np.float32, (3,)), ("base", np.complex64, ()), ("b0", np.complex64, ()),
+        ("b1", np.complex64, ()), ("cell", np.int64, ()), ("fr", np.float32, ()),
+        ("fc", np.float32, ()),
+    )  # fmt: skip
+
+    def _setup_workspace(self, n: int) -> dict[str, np.ndarray]:
+        """The compiled slab set-up's output arrays for ``n`` candidates, kept across
+        poses (grown by a quarter when short): fresh arrays of some 40 MB a pose cost
+        their pages' faults again every pose (the set-up took 38 ms a pose instead of
+        22, measured at the default preset).  A pose's points are views into them, used
+        before the next pose is set up."""
+        got = getattr(self, "_workspace", None)
+        if got is None or got["keep"].size < n:
+            size = int(n * 1.25) + 1024
+            got = {name: np.empty((*lead, size), dt) for name, dt, lead in self._SETUP_FIELDS}
+            self._workspace = got
+        return got
 
     @staticmethod
     def _no_levels(box: dict) -> np.ndarray:
@@ -645,8 +672,7 @@ class SimWorld:
                 out += self._tissue_at(sub, phis, exact=exact)
                 continue
             g = self._tissue_at(sub, phi_ref * chebyshev_nodes(n), exact=exact)
-            coef = xp.asarray(barycentric_weights(phis / phi_ref, n).astype(np.complex64))
-            out += (coef @ g.reshape(n, -1)).reshape(k, hp, wp)
+            out += mix_nodes(barycentric_weights(phis / phi_ref, n), g)
         return out
 
     # scatterers per step of _tissue_at: its (nodes x points) arrays stay in the cache
@@ -954,13 +980,13 @@ class SimWorld:
         for i in range(1, n_frames):
             if dup[i]:
                 src[i] = src[i - 1]
-        coef = barycentric_weights(u[src], nodes.shape[0]).astype(np.complex64)
-        shape_nodes = nodes.shape[1:]
-        with _one_blas_thread():  # a small product: BLAS threads only cost under load
-            iq = (coef @ nodes.reshape(nodes.shape[0], -1)).reshape((n_frames, *shape_nodes))
+        coef = barycentric_weights(u[src], nodes.shape[0])
         if nu.any_rigid_motion:
-            iq = self._apply_breathing(iq, t[src])
-        frames = self._to_grey(iq, rng)
+            with _one_blas_thread():  # a small product: BLAS threads only cost under load
+                iq = self._apply_breathing(mix_nodes(coef, nodes), t[src])
+            frames = self._to_grey(iq, rng)
+        else:
+            frames = self._to_grey(nodes, rng, coef=coef)
         frames[dup] = frames[src[dup]]
         self._clock = float(self._clock + (slots_a[-1] + 1.0) / fs)
         meta = {
@@ -1033,14 +1059,21 @@ class SimWorld:
             got = self._tiled_pools[id(pool)] = (float(scale), tiled)
         return got[1]
 
-    def _to_grey(self, iq: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def _to_grey(self, iq: np.ndarray, rng: np.random.Generator, *, coef=None) -> np.ndarray:
         """8-bit frames: electronic noise, log compression, frame-grabber noise, rounding.
 
-        Frame by frame, so that each step's arrays stay in the cache (the same
-        element-wise operations in the same order as on the whole stack)."""
+        ``iq`` (T, H, W) is the IQ stack, or with ``coef`` (T, K) the node images
+        (K, H, W) it mixes (:func:`mix_nodes`; the compiled kernel mixes pixel by pixel
+        and never forms the stack).  Frame by frame, so that each step's arrays stay in
+        the cache (the same element-wise operations in the same order as on the whole
+        stack)."""
         im = self.imaging
         elec, grab = self._noise_pools()
-        n, h, w = iq.shape
+        if coef is not None and self._kernels is None:
+            with _one_blas_thread():  # a small product: BLAS threads only cost under load
+                iq, coef = mix_nodes(coef, iq), None
+        n = iq.shape[0] if coef is None else coef.shape[0]
+        h, w = iq.shape[1:]
         sig = np.float32(self._speckle_rms * 10 ** (im.noise_db / 20.0))
         ref = self._speckle_rms * 10 ** (im.gain_db / 20.0)
         gn = np.float32(im.grabber_noise)
@@ -1054,16 +1087,14 @@ class SimWorld:
             if not im.grabber_noise:
                 g_pick = g_r = g_c = np.zeros(n, np.int64)
                 grab_t = np.zeros((1, 2 * h, 2 * w), np.float32)
-            out = np.empty(iq.shape, np.uint8)
-            power = np.empty((h, w), np.float32)
-            consts = log_constants(ref, im.dynamic_range_db)
-            for i in range(n):
-                self._kernels.noisy_power(power, iq[i], elec_t[e_pick[i]], e_r[i], e_c[i])
-                np.log(power, out=power)  # numpy's vectorised float32 log
-                self._kernels.grey_levels(
-                    out[i], power, grab_t[g_pick[i]], g_r[i], g_c[i], bool(im.grabber_noise),
-                    *consts,
-                )  # fmt: skip
+            out = np.empty((n, h, w), np.uint8)
+            mixed = coef is not None
+            weights = np.asarray(coef if mixed else np.zeros((n, 1)), np.float32)
+            self._kernels.grey_frames(
+                out, mixed, weights, _float_pairs(iq), _float_pairs(elec_t), e_pick, e_r, e_c,
+                grab_t, g_pick, g_r, g_c,
+                bool(im.grabber_noise), *log_constants(ref, im.dynamic_range_db),
+            )  # fmt: skip
             return out
         noisy = np.empty(iq.shape[1:], np.complex64)
         out = np.empty(iq.shape, np.uint8)
@@ -1161,8 +1192,7 @@ class SimWorld:
         generator, so the value depends on the pose only.
         """
         nodes, _phi_max = self.nodes()
-        coef = barycentric_weights(np.zeros(1), nodes.shape[0]).astype(np.complex64)
-        iq = (coef @ nodes.reshape(nodes.shape[0], -1)).reshape((1, *nodes.shape[1:]))
+        iq = mix_nodes(barycentric_weights(np.zeros(1), nodes.shape[0]), nodes)
         if self.nuisance.any_rigid_motion:
             h, w = self.imaging.shape
             iq = iq[:, self._mz : self._mz + h, self._mx : self._mx + w]
