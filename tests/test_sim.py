@@ -580,3 +580,16 @@ def test_numba_kernels_agree_under_rigid_motion(monkeypatch):
         frames[mode] = w.source.acquire(12).frames
     diff = np.abs(frames["numba"].astype(int) - frames["numpy"].astype(int))
     assert diff.max() <= 1 and np.mean(diff > 0) < 1e-3
+
+
+def test_compiled_sincos_is_within_float32_rounding():
+    """The slab set-up's carrier uses a polynomial sin/cos on [-pi, pi]: as close to the
+    exact values as float32 rounding allows (half an ulp of 1: 6e-8)."""
+    pytest.importorskip("numba")
+    from vibalign.sim import _numba_kernels as k
+
+    x = np.linspace(-np.pi, np.pi, 3001).astype(np.float32)
+    got = np.array([k.sincos_reduced(v) for v in x], np.float64)
+    exact = x.astype(np.float64)
+    assert np.abs(got[:, 0] - np.sin(exact)).max() < 6e-8
+    assert np.abs(got[:, 1] - np.cos(exact)).max() < 6e-8

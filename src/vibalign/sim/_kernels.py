@@ -16,13 +16,13 @@ numba installed (``pip install "vibalign[fast]"``) and ``VIBALIGN_SIM_KERNELS=nu
 
 They do the numpy path's arithmetic in the same precisions (float64 positions,
 float32 displacements and weights), but not always in the same order (the splat adds
-the four corners directly instead of combining moments; libm's float32 ``sin``/``cos``
-are not numpy's, and a carrier phase under 1 rad is a Taylor series; the frames' log
-is within 3 ulps, not numpy's), so the images and grey levels agree to float32
-rounding (a grey level apart in under 0.1 % of pixels), not bit for bit
-(``tests/test_sim.py`` checks the agreement when numba is installed).  The kernels are
-compiled on first use and cached next to this file (numba's ``cache=True``); a new
-process loads them in about a second.
+the four corners directly instead of combining moments; the depth carrier's
+``sin``/``cos`` are a series within float32 rounding, and a carrier phase under 1 rad
+is a Taylor series; the frames' log is within 3 ulps, not numpy's), so the images and
+grey levels agree to float32 rounding (a grey level apart in under 0.1 % of pixels),
+not bit for bit (``tests/test_sim.py`` checks the agreement when numba is installed).
+The kernels are compiled on first use and cached next to this file (numba's
+``cache=True``); a new process loads them in about a second.
 """
 
 from __future__ import annotations
