@@ -593,3 +593,36 @@ def test_compiled_sincos_is_within_float32_rounding():
     exact = x.astype(np.float64)
     assert np.abs(got[:, 0] - np.sin(exact)).max() < 6e-8
     assert np.abs(got[:, 1] - np.cos(exact)).max() < 6e-8
+
+
+def _render_once(seed: int):
+    w = SimWorld.create(seed=seed, preset="small", offset_mm=0.6, rotation_deg=2.0)
+    return w.nodes()[0], w.source.acquire(16).frames
+
+
+def test_numba_threads_do_not_change_the_images(monkeypatch):
+    """The compiled kernels run on numba's threads in a lone process and on one inside a
+    parallel task: the node images and frames are the same bit for bit, also when two
+    Python threads render at once (one of them then runs its kernels serially)."""
+    pytest.importorskip("numba")
+    import threading
+
+    from vibalign.energy._core import one_fft_worker
+    from vibalign.sim import _kernels
+
+    monkeypatch.setenv(_kernels.ENV_VAR, "numba")
+    with one_fft_worker():
+        serial = [_render_once(s) for s in (4, 5)]
+    threaded = [_render_once(s) for s in (4, 5)]
+    together: dict[int, tuple] = {}
+    workers = [
+        threading.Thread(target=lambda s=s: together.__setitem__(s, _render_once(s)))
+        for s in (4, 5)
+    ]
+    for t in workers:
+        t.start()
+    for t in workers:
+        t.join()
+    for (n0, f0), (n1, f1), s in zip(serial, threaded, (4, 5), strict=True):
+        assert np.array_equal(n0, n1) and np.array_equal(f0, f1)
+        assert np.array_equal(n0, together[s][0]) and np.array_equal(f0, together[s][1])

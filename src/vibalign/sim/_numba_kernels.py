@@ -8,7 +8,9 @@ new process (about 5 s) and its cache index grew by one entry each time.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import threading
 
 import numba
 import numpy as np
@@ -23,6 +25,34 @@ jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 # clip and rounding of numpy's path); their log is a series within 3 ulps.
 _FASTMATH = True
 fast_jit = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath=_FASTMATH)
+# kernels with a prange over independent parts (numba's threads; one thread inside a
+# parallel task, every core in a lone process: ``vibalign.energy._core.fft_workers``)
+_PARALLEL = {"cache": True, "nogil": True, "error_model": "numpy", "parallel": True}
+par_jit = numba.njit(fastmath=_FASTMATH, **_PARALLEL)
+par_ieee_jit = numba.njit(**_PARALLEL)  # parallel, IEEE arithmetic (the grey levels)
+
+
+_LAUNCH = threading.Lock()  # held while a thread's parallel kernels run
+
+
+@contextlib.contextmanager
+def parallel_threads(requested: int):
+    """The number of threads for the parallel kernels launched in this block.
+
+    ``requested`` (``-1``: every thread numba has), within 1 and numba's pool; 1 while
+    another Python thread is inside such a block, since numba's default (workqueue)
+    threading layer takes one parallel launch at a time and aborts the process on a
+    second.  With 1 the kernels take their serial loops and launch nothing."""
+    pool = numba.config.NUMBA_NUM_THREADS
+    n = pool if requested < 0 else max(1, min(int(requested), pool))
+    if n > 1 and _LAUNCH.acquire(blocking=False):
+        try:
+            numba.set_num_threads(n)
+            yield n
+        finally:
+            _LAUNCH.release()
+    else:
+        yield 1
 
 
 @fast_jit
@@ -56,24 +86,12 @@ def sincos_reduced(ph):
 
 
 @fast_jit
-def slab_setup(
-    xyz, sel, position, rot, turned, ext_cut, row_scale, row_off, col_scale, col_off,
-    hp, wp, table, bz0, bdz, bdy, extent, amp, gain, rho, tang, k2, level_of, n_levels,
-    keep, idx, qy32, qz32, g_out, rho_out, tang_out, base, b0, b1, cell, fr, fc,
+def _cut_range(
+    j0, j1, xyz, sel, position, rot, turned, ext_cut, row_scale, row_off, col_scale, col_off,
+    hp, wp, level_of, stripe_rows, n_stripes, keep, key,
 ):  # fmt: skip
-    """Per candidate scatterer: the probe-frame cut and everything the splat needs.
-
-    Returns the kept count per node group (``level_of``: each box scatterer's group);
-    fills, group by group, each group in candidate order, the first entries of the
-    output arrays (at least as long as ``sel``; a workspace the caller keeps, as fresh
-    arrays of this size cost page faults on every pose): idx, qy, qz (float32), gain,
-    rho/tang (3, n) in the probe frame, base, b0, b1 (complex64), cell, fr, fc
-    (``keep``: scratch)."""
-    n = sel.shape[0]
-    nz, ny = table.shape
-    # pass 1: the cut, and the size of each group
-    counts = np.zeros(n_levels, np.int64)
-    for j in range(n):
+    """Pass 1 of :func:`slab_setup` over candidates ``j0:j1``: kept or not, and the part."""
+    for j in range(j0, j1):
         s = sel[j]
         qx, qy, qz = probe_frame(xyz, s, position, rot, turned)
         rows = qz * row_scale + row_off
@@ -81,26 +99,30 @@ def slab_setup(
         inside = abs(qy) <= ext_cut and rows >= 1 and rows < hp - 2
         keep[j] = inside and cols >= 1 and cols < wp - 2
         if keep[j]:
-            counts[level_of[s]] += 1
-    start = np.zeros(n_levels, np.int64)
-    for lv in range(1, n_levels):
-        start[lv] = start[lv - 1] + counts[lv - 1]
+            key[j] = level_of[s] * n_stripes + min(int(rows) // stripe_rows, n_stripes - 1)
+
+
+@fast_jit
+def _setup_range(
+    j0, j1, xyz, sel, position, rot, turned, row_scale, row_off, col_scale, col_off, wp,
+    table, bz0, bdz, bdy, extent, amp, gain, rho, tang, k2, keep, key, qy32, qz32, g_out,
+    rho_out, tang_out, base, b0, b1, cell, fr, fc,
+):  # fmt: skip
+    """Pass 2 of :func:`slab_setup` over candidates ``j0:j1``: each kept one at its
+    place ``key[j]``."""
+    nz, ny = table.shape
     two_pi = 2.0 * math.pi
     inv_two_pi = 1.0 / two_pi
     z_top = nz - 1.000001
     inv_dy32 = f32(1.0 / bdy)
-    m = 0
-    for j in range(n):
+    for j in range(j0, j1):
         if not keep[j]:
             continue
         s = sel[j]
-        lv = level_of[s]
-        m = start[lv]
-        start[lv] += 1
+        m = key[j]
         qx, qy, qz = probe_frame(xyz, s, position, rot, turned)
         rows = qz * row_scale + row_off
         cols = qx * col_scale + col_off
-        idx[m] = s
         qy32[m] = qy
         qz32[m] = qz
         g_out[m] = gain[s]
@@ -149,16 +171,83 @@ def slab_setup(
         cell[m] = int(r0) * wp + int(c0)
         fr[m] = rows - r0
         fc[m] = cols - c0
+
+
+_SETUP_CHUNK = 16384  # candidates per parallel step of the slab set-up
+
+
+@par_jit
+def slab_setup(
+    threads, xyz, sel, position, rot, turned, ext_cut, row_scale, row_off, col_scale,
+    col_off, hp, wp, table, bz0, bdz, bdy, extent, amp, gain, rho, tang, k2, level_of,
+    n_levels, stripe_rows, n_stripes, keep, key, qy32, qz32, g_out, rho_out, tang_out, base,
+    b0, b1, cell, fr, fc,
+):  # fmt: skip
+    """Per candidate scatterer: the probe-frame cut and everything the splat needs.
+
+    Returns the kept count per part: node group (``level_of``: each box scatterer's
+    group) and grid stripe (``n_stripes`` of ``stripe_rows`` rows, by the cell's row),
+    group by group, stripe by stripe.  Fills, in that order and each part in candidate
+    order, the first entries of the output arrays (at least as long as ``sel``: a
+    workspace the caller keeps, as fresh arrays of this size cost page faults on every
+    pose): qy, qz (float32), gain, rho/tang (3, n) in the probe frame, base, b0, b1
+    (complex64), cell, fr, fc (``keep`` and ``key``: scratch).  The two passes over the
+    candidates run on ``threads`` threads (each candidate on its own, its place decided
+    in order in between: the same arrays whatever the number)."""
+    n = sel.shape[0]
+    n_chunks = (n + _SETUP_CHUNK - 1) // _SETUP_CHUNK
+    if threads > 1:
+        for q in numba.prange(n_chunks):
+            _cut_range(
+                q * _SETUP_CHUNK, min(n, (q + 1) * _SETUP_CHUNK), xyz, sel, position, rot,
+                turned, ext_cut, row_scale, row_off, col_scale, col_off, hp, wp, level_of,
+                stripe_rows, n_stripes, keep, key,
+            )  # fmt: skip
+    else:
+        _cut_range(
+            0, n, xyz, sel, position, rot, turned, ext_cut, row_scale, row_off, col_scale,
+            col_off, hp, wp, level_of, stripe_rows, n_stripes, keep, key,
+        )  # fmt: skip
+    # in order: the size of each part, then each kept candidate's place (into key)
+    n_keys = n_levels * n_stripes
+    counts = np.zeros(n_keys, np.int64)
+    for j in range(n):
+        if keep[j]:
+            counts[key[j]] += 1
+    start = np.zeros(n_keys, np.int64)
+    for lv in range(1, n_keys):
+        start[lv] = start[lv - 1] + counts[lv - 1]
+    for j in range(n):
+        if keep[j]:
+            part = key[j]
+            key[j] = start[part]
+            start[part] += 1
+    if threads > 1:
+        for q in numba.prange(n_chunks):
+            _setup_range(
+                q * _SETUP_CHUNK, min(n, (q + 1) * _SETUP_CHUNK), xyz, sel, position, rot,
+                turned, row_scale, row_off, col_scale, col_off, wp, table, bz0, bdz, bdy,
+                extent, amp, gain, rho, tang, k2, keep, key, qy32, qz32, g_out, rho_out,
+                tang_out, base, b0, b1, cell, fr, fc,
+            )  # fmt: skip
+    else:
+        _setup_range(
+            0, n, xyz, sel, position, rot, turned, row_scale, row_off, col_scale, col_off, wp,
+            table, bz0, bdz, bdy, extent, amp, gain, rho, tang, k2, keep, key, qy32, qz32,
+            g_out, rho_out, tang_out, base, b0, b1, cell, fr, fc,
+        )  # fmt: skip
     return counts
 
 
 @fast_jit
 def splat_nodes(
-    grids, cell, fr, fc, b0, b1, gain, rho, tang, phis, k2, inv_dz, inv_dx, wp, large
+    grids, cell, fr, fc, b0, b1, gain, rho, tang, phis, k2, inv_dz, inv_dx, wp, large,
+    start=0, stop=-1,
 ):  # fmt: skip
-    """Add the scatterers, moved to each angle of ``phis``, to ``grids`` (K, Hp*Wp)
-    by bilinear splatting (in runs of points that keep their data in the cache)."""
-    n = gain.shape[0]
+    """Add the scatterers ``start:stop`` (all by default), moved to each angle of
+    ``phis``, to ``grids`` (K, Hp*Wp) by bilinear splatting (in runs of points that keep
+    their data in the cache)."""
+    n = gain.shape[0] if stop < 0 else stop
     k = phis.shape[0]
     run = 2048
     k2f = f32(k2)
@@ -174,7 +263,7 @@ def splat_nodes(
         f32(1 / 40320),
         f32(-1 / 3628800),
     )
-    for a in range(0, n, run):
+    for a in range(start, n, run):
         e = min(n, a + run)
         for kk in range(k):
             phi = phis[kk]
@@ -217,6 +306,38 @@ def splat_nodes(
                 g[j + 1] += v0 * c
                 g[j + wp] += vr - vr * c
                 g[j + wp + 1] += vr * c
+
+
+@par_jit
+def splat_stripes(
+    grids, stripes, threads, cell, fr, fc, b0, b1, gain, rho, tang, phis, k2, inv_dz,
+    inv_dx, wp, large,
+):  # fmt: skip
+    """:func:`splat_nodes` over points sorted into horizontal stripes of the grid
+    (``stripes``: the S + 1 bounds of each stripe's points): the even stripes first,
+    then the odd ones, the stripes of each pass on ``threads`` threads at once.
+
+    A stripe's points move by under a pixel (the caller checks) and splat onto their
+    cell's row and the next, so two stripes of one pass, an odd stripe apart, never add
+    to the same grid cell: every cell gets its additions in the same order whatever the
+    number of threads, and the grids are the same bit for bit."""
+    n_s = stripes.shape[0] - 1
+    for first in range(2):
+        n_pass = (n_s - first + 1) // 2
+        if threads > 1:
+            for q in numba.prange(n_pass):
+                i = first + 2 * q
+                splat_nodes(
+                    grids, cell, fr, fc, b0, b1, gain, rho, tang, phis, k2, inv_dz, inv_dx,
+                    wp, large, stripes[i], stripes[i + 1],
+                )  # fmt: skip
+        else:
+            for q in range(n_pass):
+                i = first + 2 * q
+                splat_nodes(
+                    grids, cell, fr, fc, b0, b1, gain, rho, tang, phis, k2, inv_dz, inv_dx,
+                    wp, large, stripes[i], stripes[i + 1],
+                )  # fmt: skip
 
 
 # the frame kernel's row loops: float32, fast-math so that LLVM vectorises them (the
@@ -270,9 +391,49 @@ def _ln_row(out, bits, mant, mant_f):
 
 
 @jit
+def _grey_block(
+    out, r0, r1, mixed, coef, nodes_f, elec_f, e_pick, e_r, e_c, grab, g_pick, g_r, g_c,
+    has_grab, ln_to_db, ref_db, dr_db, scale,
+):  # fmt: skip
+    """Rows ``r0:r1`` of every frame of :func:`grey_frames`."""
+    n_t = out.shape[0]
+    w = out.shape[2]
+    zero = f32(0.0)
+    top = f32(255.0)
+    acc = np.empty(2 * w, np.float32)
+    power = np.empty(w, np.float32)
+    bits = power.view(np.int32)
+    mant = np.empty(w, np.int32)
+    mant_f = mant.view(np.float32)
+    ln_p = np.empty(w, np.float32)
+    for t in range(n_t):
+        ef = elec_f[e_pick[t]]
+        gf = grab[g_pick[t]]
+        er, ec, gr, gc = e_r[t], e_c[t], g_r[t], g_c[t]
+        for r in range(r0, r1):
+            if mixed:
+                _mix_row(acc, nodes_f, coef[t], r)
+                _power_row(power, acc, ef[er + r, 2 * ec : 2 * (ec + w)])
+            else:
+                _power_row(power, nodes_f[t, r], ef[er + r, 2 * ec : 2 * (ec + w)])
+            _ln_row(ln_p, bits, mant, mant_f)
+            o = out[t, r]
+            for c in range(w):
+                g = ln_p[c] * ln_to_db
+                g -= ref_db
+                g += dr_db
+                g *= scale
+                g = min(max(g, zero), top)
+                if has_grab:
+                    g += gf[gr + r, gc + c]
+                g = np.rint(g)
+                o[c] = np.uint8(min(max(g, zero), top))
+
+
+@par_ieee_jit
 def grey_frames(
-    out, mixed, coef, nodes_f, elec_f, e_pick, e_r, e_c, grab, g_pick, g_r, g_c, has_grab,
-    ln_to_db, ref_db, dr_db, scale,
+    out, threads, mixed, coef, nodes_f, elec_f, e_pick, e_r, e_c, grab, g_pick, g_r, g_c,
+    has_grab, ln_to_db, ref_db, dr_db, scale,
 ):  # fmt: skip
     """8-bit frames ``out`` (T, H, W) from IQ images, row by row: the IQ row (``mixed``:
     ``sum_k coef[t, k] nodes[k]`` from the node images, the ``(T, H, W)`` stack never
@@ -282,42 +443,23 @@ def grey_frames(
     as float32 views (``nodes_f`` (K or T, H, 2W), ``elec_f`` (P, 2H, 4W)).
 
     In blocks of rows, so that the node images' rows stay in the cache across all
-    frames."""
-    n_t = out.shape[0]
-    h, w = out.shape[1], out.shape[2]
-    zero = f32(0.0)
-    top = f32(255.0)
-    acc = np.empty(2 * w, np.float32)
-    power = np.empty(w, np.float32)
-    bits = power.view(np.int32)
-    mant = np.empty(w, np.int32)
-    mant_f = mant.view(np.float32)
-    ln_p = np.empty(w, np.float32)
+    frames; the blocks on ``threads`` threads (every pixel on its own: the same frames
+    whatever the number)."""
+    h = out.shape[1]
     block = 8
-    for r0 in range(0, h, block):
-        r1 = min(h, r0 + block)
-        for t in range(n_t):
-            ef = elec_f[e_pick[t]]
-            gf = grab[g_pick[t]]
-            er, ec, gr, gc = e_r[t], e_c[t], g_r[t], g_c[t]
-            for r in range(r0, r1):
-                if mixed:
-                    _mix_row(acc, nodes_f, coef[t], r)
-                    _power_row(power, acc, ef[er + r, 2 * ec : 2 * (ec + w)])
-                else:
-                    _power_row(power, nodes_f[t, r], ef[er + r, 2 * ec : 2 * (ec + w)])
-                _ln_row(ln_p, bits, mant, mant_f)
-                o = out[t, r]
-                for c in range(w):
-                    g = ln_p[c] * ln_to_db
-                    g -= ref_db
-                    g += dr_db
-                    g *= scale
-                    g = min(max(g, zero), top)
-                    if has_grab:
-                        g += gf[gr + r, gc + c]
-                    g = np.rint(g)
-                    o[c] = np.uint8(min(max(g, zero), top))
+    n_blocks = (h + block - 1) // block
+    if threads > 1:
+        for q in numba.prange(n_blocks):
+            _grey_block(
+                out, q * block, min(h, (q + 1) * block), mixed, coef, nodes_f, elec_f, e_pick,
+                e_r, e_c, grab, g_pick, g_r, g_c, has_grab, ln_to_db, ref_db, dr_db, scale,
+            )  # fmt: skip
+    else:
+        for q in range(n_blocks):
+            _grey_block(
+                out, q * block, min(h, (q + 1) * block), mixed, coef, nodes_f, elec_f, e_pick,
+                e_r, e_c, grab, g_pick, g_r, g_c, has_grab, ln_to_db, ref_db, dr_db, scale,
+            )  # fmt: skip
 
 
 @fast_jit

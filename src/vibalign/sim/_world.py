@@ -11,7 +11,7 @@ import scipy.fft
 
 from .._errors import ConfigError, InputError
 from .._types import FrameBatch, Pose
-from ..energy._core import _one_blas_thread
+from ..energy._core import _one_blas_thread, fft_workers
 from ..energy._xp import to_host
 from ._beam import ElevationBeam
 from ._config import (
@@ -43,6 +43,9 @@ from ._scene import Tissue, make_needle, needle_reflectors, reflector_positions
 __all__ = ["SimWorld"]
 
 _NODE_LEVELS = (3, 5)  # node counts below the most a scatterer may get (node_groups)
+# the per-point arrays of a slab's scatterers (the set-up's outputs the splat reads)
+_POINT_FIELDS = ("qy", "qz", "gain", "rho", "tang", "base", "b0", "b1", "cell", "fr", "fc")
+_SPLAT_STRIPES = 8  # grid stripes of the compiled splat: up to 4 threads a pass
 
 _WALL_HALF_MM = 0.3  # half width of the needle-wall band used for calibration and CNR
 _BG_BAND_MM = (2.5, 5.0)  # in-plane distance band of the CNR background
@@ -612,24 +615,49 @@ class SimWorld:
         else:
             levels, level_of = [k], self._no_levels(box)
         work = self._setup_workspace(sel.size)
-        counts = self._kernels.slab_setup(
-            box["xyz"], sel, np.asarray(position, np.float64), np.asarray(rotation, np.float64),
-            turned, im.elevation_extent_mm + 0.2, 1.0 / dz, -im.depth_range_mm[0] / dz + self._mz,
-            1.0 / dx, 0.5 * im.width_mm / dx - 0.5 + self._mx, hp, wp, beam.table,
-            float(beam.z[0]), float(beam._dz), float(beam._dy), beam.extent_mm,
-            box["amp"], box["gain"], box["rho"], box["tang"], 2.0 * im.k0_per_mm,
-            level_of, len(levels), *work.values(),
-        )  # fmt: skip
-        bounds = np.cumsum([0, *counts.tolist()]).tolist()
+        # grid stripes for the threaded splat (at least 3 rows: see splat_stripes)
+        stripe_rows = max(3, -(-hp // _SPLAT_STRIPES))
+        n_stripes = -(-hp // stripe_rows)
+        with self._kernels.parallel_threads(fft_workers()) as threads:  # any: same arrays
+            counts = self._kernels.slab_setup(
+                threads, box["xyz"], sel, np.asarray(position, np.float64),
+                np.asarray(rotation, np.float64), turned, im.elevation_extent_mm + 0.2, 1.0 / dz,
+                -im.depth_range_mm[0] / dz + self._mz, 1.0 / dx,
+                0.5 * im.width_mm / dx - 0.5 + self._mx, hp, wp, beam.table,
+                float(beam.z[0]), float(beam._dz), float(beam._dy), beam.extent_mm,
+                box["amp"], box["gain"], box["rho"], box["tang"], 2.0 * im.k0_per_mm,
+                level_of, len(levels), stripe_rows, n_stripes, *work.values(),
+            )  # fmt: skip
+        parts = counts.reshape(len(levels), n_stripes)
+        bounds = np.cumsum([0, *parts.sum(axis=1).tolist()]).tolist()
         pts = {name: work[name][..., : bounds[-1]] for name, _, _ in self._SETUP_FIELDS[2:]}
         pts["groups"] = [
             (n, bounds[i], bounds[i + 1]) for i, n in enumerate(levels) if bounds[i + 1] > bounds[i]
         ]
+        # each group's stripe bounds (relative to the group's start)
+        pts["stripes"] = [
+            np.concatenate([[0], np.cumsum(parts[i])]).astype(np.int64)
+            for i in range(len(levels))
+            if bounds[i + 1] > bounds[i]
+        ]
+        # the stripes may be splatted at once where no point moves by a pixel or more
+        swing_px = self._max_swing(box) * phi_ref / min(dz, dx)
+        pts["stripes_apart"] = bool(swing_px < 1.0)
         return pts
 
-    # the compiled slab set-up's outputs, in its argument order (keep and idx: scratch)
+    @staticmethod
+    def _max_swing(box: dict) -> float:
+        """The largest displacement per radian of the motor angle (mm) of the box's
+        scatterers (kept with the box)."""
+        got = box.get("_max_swing")
+        if got is None:
+            sw = box["swing"]
+            got = box["_max_swing"] = float(np.max(np.abs(sw))) if sw.size else 0.0
+        return got
+
+    # the compiled slab set-up's outputs, in its argument order (keep and key: scratch)
     _SETUP_FIELDS = (
-        ("keep", np.bool_, ()), ("idx", np.int64, ()), ("qy", np.float32, ()),
+        ("keep", np.bool_, ()), ("key", np.int64, ()), ("qy", np.float32, ()),
         ("qz", np.float32, ()), ("gain", np.float32, ()), ("rho", np.float32, (3,)),
         ("tang", np.float32, (3,)), ("base", np.complex64, ()), ("b0", np.complex64, ()),
         ("b1", np.complex64, ()), ("cell", np.int64, ()), ("fr", np.float32, ()),
@@ -666,24 +694,32 @@ class SimWorld:
         phi_ref = float(np.max(np.abs(phis))) if k else 0.0
         xp = self._xp if self._on_device(exact, False) else np
         out = xp.zeros((k, hp, wp), np.complex64)
-        for n, a, b in pts["groups"]:
-            sub = {name: xp.asarray(v[..., a:b]) for name, v in pts.items() if name != "groups"}
+        stripes = pts.get("stripes") or [None] * len(pts["groups"])
+        apart = pts.get("stripes_apart", False)
+        for (n, a, b), part in zip(pts["groups"], stripes, strict=True):
+            sub = {name: xp.asarray(pts[name][..., a:b]) for name in _POINT_FIELDS}
+            at = phis if n >= k else phi_ref * chebyshev_nodes(n)
+            g = self._tissue_at(sub, at, exact=exact, stripes=part, apart=apart)
             if n >= k:
-                out += self._tissue_at(sub, phis, exact=exact)
+                out += g
                 continue
-            g = self._tissue_at(sub, phi_ref * chebyshev_nodes(n), exact=exact)
             out += mix_nodes(barycentric_weights(phis / phi_ref, n), g)
         return out
 
     # scatterers per step of _tissue_at: its (nodes x points) arrays stay in the cache
     _SPLAT_CHUNK = 32768
 
-    def _tissue_at(self, pts: dict, phis: np.ndarray, *, exact: bool) -> np.ndarray:
+    def _tissue_at(
+        self, pts: dict, phis: np.ndarray, *, exact: bool, stripes=None, apart: bool = False
+    ) -> np.ndarray:
         """Splat grids ``(K, Hp, Wp)`` of some scatterers at angles ``phis``.
 
         In runs of ``_SPLAT_CHUNK`` scatterers, all angles at once: the per-point
         arithmetic is the same, and the moments are accumulated in the same order
         (:func:`add_cell_moments`), so the grids are those of one pass over all points.
+        The compiled splat takes the points by grid stripe (``stripes``: their bounds,
+        from the compiled set-up), on threads where they lie ``apart`` (see
+        ``splat_stripes``): the grids do not depend on the number of threads.
         """
         hp, wp = self._padded
         k = len(phis)
@@ -693,11 +729,16 @@ class SimWorld:
         if self._kernels is not None and not exact and not device:
             dz, dx = self._px
             grids = np.zeros((k, hp * wp), np.complex64)
-            self._kernels.splat_nodes(
-                grids, pts["cell"], pts["fr"], pts["fc"], pts["b0"], pts["b1"], pts["gain"],
+            args = (
+                pts["cell"], pts["fr"], pts["fc"], pts["b0"], pts["b1"], pts["gain"],
                 pts["rho"], pts["tang"], phis.astype(np.float32), 2.0 * self.imaging.k0_per_mm,
                 np.float32(1.0 / dz), np.float32(1.0 / dx), wp, large,
             )  # fmt: skip
+            if stripes is None:
+                self._kernels.splat_nodes(grids, *args)
+            else:
+                with self._kernels.parallel_threads(fft_workers() if apart else 1) as threads:
+                    self._kernels.splat_stripes(grids, stripes, threads, *args)
             return grids.reshape(k, hp, wp)
         xp = self._xp if device else np
         moments = xp.zeros((4, k * hp * wp), np.complex64)
@@ -1090,11 +1131,12 @@ class SimWorld:
             out = np.empty((n, h, w), np.uint8)
             mixed = coef is not None
             weights = np.asarray(coef if mixed else np.zeros((n, 1)), np.float32)
-            self._kernels.grey_frames(
-                out, mixed, weights, _float_pairs(iq), _float_pairs(elec_t), e_pick, e_r, e_c,
-                grab_t, g_pick, g_r, g_c,
-                bool(im.grabber_noise), *log_constants(ref, im.dynamic_range_db),
-            )  # fmt: skip
+            with self._kernels.parallel_threads(fft_workers()) as threads:
+                self._kernels.grey_frames(
+                    out, threads, mixed, weights, _float_pairs(iq), _float_pairs(elec_t), e_pick,
+                    e_r, e_c, grab_t, g_pick, g_r, g_c,
+                    bool(im.grabber_noise), *log_constants(ref, im.dynamic_range_db),
+                )  # fmt: skip
             return out
         noisy = np.empty(iq.shape[1:], np.complex64)
         out = np.empty(iq.shape, np.uint8)
