@@ -700,10 +700,7 @@ class SimWorld:
             sub = {name: xp.asarray(pts[name][..., a:b]) for name in _POINT_FIELDS}
             at = phis if n >= k else phi_ref * chebyshev_nodes(n)
             g = self._tissue_at(sub, at, exact=exact, stripes=part, apart=apart)
-            if n >= k:
-                out += g
-                continue
-            out += mix_nodes(barycentric_weights(phis / phi_ref, n), g)
+            out += g if n >= k else mix_nodes(barycentric_weights(phis / phi_ref, n), g)
         return out
 
     # scatterers per step of _tissue_at: its (nodes x points) arrays stay in the cache
