@@ -3,8 +3,9 @@
 For each preset: the world's creation, a cold acquisition (new pose: scatterer selection,
 shear field and the Chebyshev-node images are computed), and warm acquisitions at the
 same pose (node interpolation, noise, log compression, 8-bit).  Wall-clock and process
-CPU times are both reported; the machine's load average is recorded because the CPU may
-be shared.  Writes ``benchmarks/results/sim.json``.
+CPU times (all threads: with ``VIBALIGN_SIM_KERNELS=numba`` a lone process renders on
+every core, docs/scaling.md) are both reported; the machine's load average is recorded
+because the CPU may be shared.  Writes ``benchmarks/results/sim.json``.
 
 ``--baseline-src DIR`` measures another version of the code side by side: each round
 runs this benchmark once in a subprocess on ``DIR`` (e.g. ``/work/main/src``) and once
