@@ -159,6 +159,51 @@ def os_pid():
     return os.getpid()
 
 
+_KILLED_PARENT = """
+import os, signal, sys
+from vibalign.control._parallel import task_pool
+from vibalign.control._parallel import map_tasks
+import test_parallel as t
+with task_pool(workers=2) as pool:
+    pids = sorted(set(map_tasks(t._pid, range(8), pool=pool)))
+    print("PIDS", *pids, flush=True)
+    os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie (exited, not yet reaped by init) counts as gone
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(") ")[1][0] != "Z"
+    except (OSError, IndexError):
+        return True
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+def test_pool_workers_end_when_their_parent_is_killed(tmp_path):
+    """A benchmark killed by a job scheduler leaves no idle workers behind."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), *sys.path])}
+    # to a file, not a pipe: workers left behind would hold a pipe open
+    log = tmp_path / "out.txt"
+    with log.open("w") as f:
+        rc = subprocess.run(
+            [sys.executable, "-c", _KILLED_PARENT], stdout=f, stderr=f, env=env, timeout=120
+        ).returncode
+    text = log.read_text()
+    assert rc == -9, text[-2000:]
+    line = next((ln for ln in text.splitlines() if ln.startswith("PIDS ")), "")
+    pids = [int(v) for v in line.split()[1:]]
+    assert pids, text[-2000:]
+    deadline = time.monotonic() + 20.0
+    while time.monotonic() < deadline and any(_alive(p) for p in pids):
+        time.sleep(0.2)
+    assert not any(_alive(p) for p in pids)
+
+
 def _trim_threshold(_):
     import os
 

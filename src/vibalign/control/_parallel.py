@@ -16,7 +16,10 @@ worker by the scheduler; a task that raises is retried ``retries`` times.
 from __future__ import annotations
 
 import contextlib
+import os
 import re
+import threading
+import time
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
@@ -32,6 +35,23 @@ CONNECT_TIMEOUT_S = 20.0
 #: glibc's trim threshold, which Dask's nannies set for their workers (see _dask_client)
 TRIM_VARIABLE = "MALLOC_TRIM_THRESHOLD_"
 _NANNY_ENV = "distributed.nanny.pre-spawn-environ"
+
+
+def exit_with_parent(parent_pid: int, *, poll_s: float = 1.0) -> None:
+    """A pool worker's initializer: end the worker once its parent process is gone.
+
+    A pool's workers wait on their task queue and do not notice a parent that was killed
+    (SIGTERM from a job scheduler, SIGKILL): they would stay, idle, until the machine
+    restarts.  A daemon thread checks every ``poll_s`` seconds whether the worker's parent
+    is still ``parent_pid`` and ends the worker when it is not.
+    """
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(poll_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="vibalign-exit-with-parent", daemon=True).start()
 
 
 def check_scheduler(scheduler: str | None) -> str | None:
@@ -146,7 +166,12 @@ def task_pool(*, workers: int = 1, scheduler: str | None = None, retries: int = 
         from concurrent.futures import ProcessPoolExecutor
 
         ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as executor:
+        with ProcessPoolExecutor(
+            max_workers=workers,
+            mp_context=ctx,
+            initializer=exit_with_parent,
+            initargs=(os.getpid(),),
+        ) as executor:
             yield TaskPool(
                 workers=workers, scheduler=None, retries=retries, executor=executor, client=None
             )
