@@ -731,11 +731,9 @@ class SimWorld:
                 pts["rho"], pts["tang"], phis.astype(np.float32), 2.0 * self.imaging.k0_per_mm,
                 np.float32(1.0 / dz), np.float32(1.0 / dx), wp, large,
             )  # fmt: skip
-            if stripes is None:
-                self._kernels.splat_nodes(grids, *args)
-            else:
-                with self._kernels.parallel_threads(fft_workers() if apart else 1) as threads:
-                    self._kernels.splat_stripes(grids, stripes, threads, *args)
+            # the compiled set-up (the only source of points here) gives the stripes
+            with self._kernels.parallel_threads(fft_workers() if apart else 1) as threads:
+                self._kernels.splat_stripes(grids, stripes, threads, *args)
             return grids.reshape(k, hp, wp)
         xp = self._xp if device else np
         moments = xp.zeros((4, k * hp * wp), np.complex64)
