@@ -22,6 +22,7 @@ __all__ = [
     "mix_nodes",
     "node_groups",
     "nodes_needed",
+    "psf_taps",
     "psf_transfer",
     "splat_cells",
     "splat_iq",
@@ -153,6 +154,24 @@ def psf_transfer(shape, pixel_mm, sigma_axial_mm, sigma_lateral_mm) -> np.ndarra
     kz = np.exp(-0.5 * (iz * dz / sigma_axial_mm) ** 2)
     kx = np.exp(-0.5 * (ix * dx / sigma_lateral_mm) ** 2)
     return np.outer(np.fft.fft(kz), np.fft.fft(kx)).astype(np.complex64)
+
+
+def psf_taps(pixel_mm, sigma_axial_mm, sigma_lateral_mm, *, shape, floor=1e-12):
+    """The sampled Gaussian envelope PSF of :func:`psf_transfer` as its two separable
+    factors, cut where they fall below ``floor`` (float32 resolves 6e-8 of the centre).
+
+    Returns
+    -------
+    kz, kx : (2 Rz + 1,), (2 Rx + 1,) ndarray of float32
+        Centred taps, each half at most half of ``shape`` (the padded grid, whose
+        circular convolution they stand for).
+    """
+    out = []
+    for d, sigma, n in zip(pixel_mm, (sigma_axial_mm, sigma_lateral_mm), shape, strict=True):
+        radius = min(math.ceil(sigma / d * math.sqrt(-2.0 * math.log(floor))), (n - 1) // 2)
+        i = np.arange(-radius, radius + 1)
+        out.append(np.exp(-0.5 * (i * d / sigma) ** 2).astype(np.float32))
+    return out[0], out[1]
 
 
 def splat_iq(rows, cols, values, shape) -> np.ndarray:

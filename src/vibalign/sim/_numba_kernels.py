@@ -340,6 +340,80 @@ def splat_stripes(
                 )  # fmt: skip
 
 
+@fast_jit
+def _psf_one(work, mix_q, dst, acc, ext, tmp, kz, kx, r0, c0):
+    """One node: ``dst`` (h, 2w) = rows ``r0:r0+h``, columns ``c0:c0+w`` of the circular
+    convolution of ``sum_s mix_q[s] work[s]`` (S, Hp, 2 Wp; complex as float32 pairs)
+    with ``kz (x) kx``, the mixed rows formed one at a time."""
+    n_s = work.shape[0]
+    hp = work.shape[1]
+    wp2 = work.shape[2]
+    wp = wp2 // 2
+    w2 = dst.shape[1]
+    rz = kz.shape[0] // 2
+    rx = kx.shape[0] // 2
+    n_ext = ext.shape[0] // 2
+    for i in range(tmp.shape[0]):
+        r = (r0 - rz + i) % hp
+        for c in range(wp2):
+            acc[c] = 0
+        for s in range(n_s):
+            m = mix_q[s]
+            if m != 0:
+                row = work[s, r]
+                for c in range(wp2):
+                    acc[c] += m * row[c]
+        for c in range(n_ext):  # the row's columns c0 - rx .. c0 + w + rx, wrapped
+            q = (c0 - rx + c) % wp
+            ext[2 * c] = acc[2 * q]
+            ext[2 * c + 1] = acc[2 * q + 1]
+        t = tmp[i]
+        for c in range(w2):
+            t[c] = 0
+        for j in range(kx.shape[0]):
+            kj = kx[j]
+            o = 2 * j
+            for c in range(w2):
+                t[c] += kj * ext[o + c]
+    for i in range(dst.shape[0]):
+        d = dst[i]
+        for c in range(w2):
+            d[c] = 0
+        for j in range(kz.shape[0]):
+            kj = kz[j]
+            t = tmp[i + j]
+            for c in range(w2):
+                d[c] += kj * t[c]
+
+
+@par_jit
+def psf_convolve(work, mix, out, threads, kz, kx, r0, c0):
+    """Node images ``out`` (K, h, 2w): the window at ``(r0, c0)`` of ``mix @ work`` (the
+    grids (S, Hp, 2 Wp), complex as float32 pairs, mixed by the real ``mix`` (K, S))
+    convolved circularly with the separable PSF ``kz (x) kx`` (odd lengths, centred):
+    what the FFT product with the PSF's transfer function gives (the taps beyond these
+    are below float32 resolution), at a fraction of its cost.  Lateral pass, then axial;
+    the nodes on ``threads`` threads (each one on its own: the same images whatever the
+    number)."""
+    k = out.shape[0]
+    h = out.shape[1]
+    w2 = out.shape[2]
+    rows = h + kz.shape[0] - 1
+    n_ext = w2 // 2 + kx.shape[0] - 1
+    if threads > 1:
+        for q in numba.prange(k):
+            acc = np.empty(work.shape[2], np.float32)
+            ext = np.empty(2 * n_ext, np.float32)
+            tmp = np.empty((rows, w2), np.float32)
+            _psf_one(work, mix[q], out[q], acc, ext, tmp, kz, kx, r0, c0)
+    else:
+        acc = np.empty(work.shape[2], np.float32)
+        ext = np.empty(2 * n_ext, np.float32)
+        tmp = np.empty((rows, w2), np.float32)
+        for q in range(k):
+            _psf_one(work, mix[q], out[q], acc, ext, tmp, kz, kx, r0, c0)
+
+
 # the frame kernel's row loops: float32, fast-math so that LLVM vectorises them (the
 # grey levels themselves are computed with IEEE arithmetic, in grey_frames)
 _SQRT2_32 = f32(math.sqrt(2.0))

@@ -34,6 +34,7 @@ from ._imaging import (
     mix_nodes,
     node_groups,
     nodes_needed,
+    psf_taps,
     psf_transfer,
     splat_iq,
 )
@@ -134,6 +135,9 @@ class SimWorld:
         wp = scipy.fft.next_fast_len(w + 2 * self._mx)
         self._padded = (hp, wp)
         self._H = psf_transfer(self._padded, self._px, im.sigma_axial_mm, im.sigma_lateral_mm)
+        self._psf_taps = psf_taps(
+            self._px, im.sigma_axial_mm, im.sigma_lateral_mm, shape=self._padded
+        )
         z0, z1 = im.depth_range_mm
         self._beam = ElevationBeam(
             (max(z0 - 2.0, 0.5), z1 + 2.0),
@@ -155,6 +159,7 @@ class SimWorld:
         self._speckle_rms = 1.0
         self._needle_gain = 1.0
         self._kernels = kernels()  # None: the numpy path
+        self._grid_work: np.ndarray | None = None  # the compiled splat's grids, kept
         self._xp = sim_array_module()  # None: new poses rendered on the CPU
         self._H_device = None if self._xp is None else self._xp.asarray(self._H)
         self._calibrate()
@@ -311,11 +316,15 @@ class SimWorld:
         h, w = im.shape
         mz, mx = self._mz, self._mx
         phis = np.asarray(phis, float)
+        device = self._on_device(exact, reference)
+        if self._kernels is not None and not (device or exact or reference):
+            with _one_blas_thread():  # BLAS's spinning threads would take numba's cores
+                work, mix = self._splat_compiled(rotation, position, phis, tissue, needle, phi_ref)
+            return self._psf_compiled(work, mix, padded)
         with _one_blas_thread():
             grids = self._splat_all(
                 rotation, position, phis, tissue, needle, phi_ref, exact, reference
             )
-        device = self._on_device(exact, reference)
         xp, psf = (self._xp, self._H_device) if device else (np, self._H)
         # in place where the module allows: the grids and their spectra are not used again
         spec = fft2(xp, grids)
@@ -324,6 +333,57 @@ class SimWorld:
         if padded:
             return iq
         return np.ascontiguousarray(iq[:, mz : mz + h, mx : mx + w])
+
+    def _splat_compiled(self, rotation, position, phis, tissue, needle, phi_ref):
+        """The compiled path's splat grids: each node group's grids stacked in a kept
+        workspace ``(S, Hp, Wp)`` (the group at ``phis`` themselves first, the needle
+        added to it; fresh arrays of this size would page-fault again every pose) and the
+        real weights ``(K, S)`` that interpolate them to ``phis``."""
+        hp, wp = self._padded
+        k = len(phis)
+        pts = self._tissue_points(rotation, position, phis) if tissue else None
+        groups = pts["groups"] if tissue else []
+        total = k + sum(n for n, _a, _b in groups if n < k)
+        size = total * hp * wp
+        if self._grid_work is None or self._grid_work.size < size:
+            self._grid_work = np.empty(size, np.complex64)
+        work = self._grid_work[:size].reshape(total, hp * wp)
+        work[...] = 0
+        mix = np.zeros((k, total), np.float32)
+        mix[:, :k] = np.eye(k, dtype=np.float32)
+        if tissue:
+            phi_top = float(np.max(np.abs(phis))) if k else 0.0
+            apart = pts["stripes_apart"]
+            at_row = k
+            for (n, a, b), part in zip(groups, pts["stripes"], strict=True):
+                sub = {name: pts[name][..., a:b] for name in _POINT_FIELDS}
+                if n >= k:
+                    self._splat_into(work[:k], sub, phis, part, apart)
+                    continue
+                rows = work[at_row : at_row + n]
+                self._splat_into(rows, sub, phi_top * chebyshev_nodes(n), part, apart)
+                mix[:, at_row : at_row + n] = barycentric_weights(phis / phi_top, n)
+                at_row += n
+        if needle:
+            self._needle_grids(work[:k].reshape(k, hp, wp), rotation, position, phis, phi_ref)
+        return work.reshape(total, hp, wp), mix
+
+    def _psf_compiled(self, work: np.ndarray, mix: np.ndarray, padded: bool) -> np.ndarray:
+        """Node images from the compiled splat's grids: each the ``mix`` of the
+        workspace's grids, convolved with the PSF directly (separable): the FFT
+        product's images within float32 rounding, only the rows and columns returned."""
+        k = mix.shape[0]
+        if padded:
+            (hh, ww), r0, c0 = self._padded, 0, 0
+        else:
+            (hh, ww), r0, c0 = self.imaging.shape, self._mz, self._mx
+        out = np.empty((k, hh, ww), np.complex64)
+        kz, kx = self._psf_taps
+        with self._kernels.parallel_threads(fft_workers()) as threads:  # any: same images
+            self._kernels.psf_convolve(
+                work.view(np.float32), mix, out.view(np.float32), threads, kz, kx, r0, c0
+            )
+        return out
 
     def _on_device(self, exact: bool, reference: bool) -> bool:
         """This render's tissue splat and FFTs run on the GPU (``VIBALIGN_SIM_DEVICE``);
@@ -724,16 +784,8 @@ class SimWorld:
         large = self.scene.coupling * float(np.max(np.abs(phis), initial=0.0)) > 0.3
         device = self._on_device(exact, False)
         if self._kernels is not None and not exact and not device:
-            dz, dx = self._px
             grids = np.zeros((k, hp * wp), np.complex64)
-            args = (
-                pts["cell"], pts["fr"], pts["fc"], pts["b0"], pts["b1"], pts["gain"],
-                pts["rho"], pts["tang"], phis.astype(np.float32), 2.0 * self.imaging.k0_per_mm,
-                np.float32(1.0 / dz), np.float32(1.0 / dx), wp, large,
-            )  # fmt: skip
-            # the compiled set-up (the only source of points here) gives the stripes
-            with self._kernels.parallel_threads(fft_workers() if apart else 1) as threads:
-                self._kernels.splat_stripes(grids, stripes, threads, *args)
+            self._splat_into(grids, pts, phis, stripes, apart)
             return grids.reshape(k, hp, wp)
         xp = self._xp if device else np
         moments = xp.zeros((4, k * hp * wp), np.complex64)
@@ -748,6 +800,20 @@ class SimWorld:
                 moments, cell, fr, fc, vals, hp * wp, scatter=scatter_add if device else None
             )
         return combine_cell_moments(moments, k, (hp, wp))
+
+    def _splat_into(self, grids, pts: dict, phis: np.ndarray, stripes, apart: bool) -> None:
+        """Add the compiled set-up's points ``pts`` at angles ``phis`` to ``grids``
+        ``(K, Hp*Wp)``, by grid stripe (``stripes``), on threads where they lie ``apart``."""
+        dz, dx = self._px
+        wp = self._padded[1]
+        large = self.scene.coupling * float(np.max(np.abs(phis), initial=0.0)) > 0.3
+        args = (
+            pts["cell"], pts["fr"], pts["fc"], pts["b0"], pts["b1"], pts["gain"],
+            pts["rho"], pts["tang"], phis.astype(np.float32), 2.0 * self.imaging.k0_per_mm,
+            np.float32(1.0 / dz), np.float32(1.0 / dx), wp, large,
+        )  # fmt: skip
+        with self._kernels.parallel_threads(fft_workers() if apart else 1) as threads:
+            self._kernels.splat_stripes(grids, stripes, threads, *args)
 
     def _moved_points(self, pts: dict, phis32, exact: bool, large: bool, moving: bool):
         """Cells, fractional offsets and complex values ``(K, N)`` of scatterers at the
