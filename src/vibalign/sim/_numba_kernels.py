@@ -105,8 +105,8 @@ def _cut_range(
 @fast_jit
 def _setup_range(
     j0, j1, xyz, sel, position, rot, turned, row_scale, row_off, col_scale, col_off, wp,
-    table, bz0, bdz, bdy, extent, amp, gain, rho, tang, k2, keep, key, qy32, qz32, g_out,
-    rho_out, tang_out, base, b0, b1, cell, fr, fc,
+    table, bz0, bdz, bdy, extent, amp, gain, rho, tang, k2, keep, key, qy32, qz32, base,
+    cell, pack,
 ):  # fmt: skip
     """Pass 2 of :func:`slab_setup` over candidates ``j0:j1``: each kept one at its
     place ``key[j]``."""
@@ -125,7 +125,7 @@ def _setup_range(
         cols = qx * col_scale + col_off
         qy32[m] = qy
         qz32[m] = qz
-        g_out[m] = gain[s]
+        pack[_P_GAIN, m] = gain[s]
         for c in range(3):
             if turned:
                 rv = rho[s, 0] * f32(rot[0, c]) + rho[s, 1] * f32(rot[1, c])
@@ -135,8 +135,8 @@ def _setup_range(
             else:
                 rv = rho[s, c]
                 tv = tang[s, c]
-            rho_out[c, m] = rv
-            tang_out[c, m] = tv
+            pack[_P_RHO + c, m] = rv
+            pack[_P_TANG + c, m] = tv
         # elevation beam: bilinear in (|y|, z), slope along |y| with the sign of y
         ay = abs(qy)
         fy = ay / bdy
@@ -164,24 +164,37 @@ def _setup_range(
         sn, cs = sincos_reduced(ph)
         bv = np.complex64(complex(a * cs, -(a * sn)))
         base[m] = bv
-        b0[m] = bv * w0
-        b1[m] = bv * wy
+        v0 = bv * w0
+        v1 = bv * wy
+        pack[_P_B0, m] = v0.real
+        pack[_P_B0 + 1, m] = v0.imag
+        pack[_P_B1, m] = v1.real
+        pack[_P_B1 + 1, m] = v1.imag
         r0 = np.floor(rows)
         c0 = np.floor(cols)
         cell[m] = int(r0) * wp + int(c0)
-        fr[m] = rows - r0
-        fc[m] = cols - c0
+        pack[_P_FR, m] = rows - r0
+        pack[_P_FC, m] = cols - c0
 
 
 _SETUP_CHUNK = 16384  # candidates per parallel step of the slab set-up
+
+# the rows of the set-up's packed float32 point data (PACK_ROWS, n), all the splat reads
+# but the cell: contiguous rows of one array, so that the splat's arithmetic vectorises
+_P_GAIN, _P_RHO, _P_TANG, _P_B0, _P_B1, _P_FR, _P_FC = 0, 1, 4, 7, 9, 11, 12
+PACK_ROWS = 13
+#: each field's first row and number of rows (b0, b1: real, imaginary)
+PACK_ROWS_OF = {
+    "gain": (_P_GAIN, 1), "rho": (_P_RHO, 3), "tang": (_P_TANG, 3), "b0": (_P_B0, 2),
+    "b1": (_P_B1, 2), "fr": (_P_FR, 1), "fc": (_P_FC, 1),
+}  # fmt: skip
 
 
 @par_jit
 def slab_setup(
     threads, xyz, sel, position, rot, turned, ext_cut, row_scale, row_off, col_scale,
     col_off, hp, wp, table, bz0, bdz, bdy, extent, amp, gain, rho, tang, k2, level_of,
-    n_levels, stripe_rows, n_stripes, keep, key, qy32, qz32, g_out, rho_out, tang_out, base,
-    b0, b1, cell, fr, fc,
+    n_levels, stripe_rows, n_stripes, keep, key, qy32, qz32, base, cell, pack,
 ):  # fmt: skip
     """Per candidate scatterer: the probe-frame cut and everything the splat needs.
 
@@ -190,8 +203,9 @@ def slab_setup(
     group by group, stripe by stripe.  Fills, in that order and each part in candidate
     order, the first entries of the output arrays (at least as long as ``sel``: a
     workspace the caller keeps, as fresh arrays of this size cost page faults on every
-    pose): qy, qz (float32), gain, rho/tang (3, n) in the probe frame, base, b0, b1
-    (complex64), cell, fr, fc (``keep`` and ``key``: scratch).  The two passes over the
+    pose): qy, qz (float32), base (complex64), cell, and the rows of ``pack``
+    (``PACK_ROWS``, n) float32: gain, rho and tang in the probe frame, b0 and b1 (real,
+    imaginary), fr, fc (``keep`` and ``key``: scratch).  The two passes over the
     candidates run on ``threads`` threads (each candidate on its own, its place decided
     in order in between: the same arrays whatever the number)."""
     n = sel.shape[0]
@@ -227,29 +241,56 @@ def slab_setup(
             _setup_range(
                 q * _SETUP_CHUNK, min(n, (q + 1) * _SETUP_CHUNK), xyz, sel, position, rot,
                 turned, row_scale, row_off, col_scale, col_off, wp, table, bz0, bdz, bdy,
-                extent, amp, gain, rho, tang, k2, keep, key, qy32, qz32, g_out, rho_out,
-                tang_out, base, b0, b1, cell, fr, fc,
+                extent, amp, gain, rho, tang, k2, keep, key, qy32, qz32, base, cell, pack,
             )  # fmt: skip
     else:
         _setup_range(
             0, n, xyz, sel, position, rot, turned, row_scale, row_off, col_scale, col_off, wp,
             table, bz0, bdz, bdy, extent, amp, gain, rho, tang, k2, keep, key, qy32, qz32,
-            g_out, rho_out, tang_out, base, b0, b1, cell, fr, fc,
+            base, cell, pack,
         )  # fmt: skip
     return counts
 
 
 @fast_jit
-def splat_nodes(
-    grids, cell, fr, fc, b0, b1, gain, rho, tang, phis, k2, inv_dz, inv_dx, wp, large,
-    start=0, stop=-1,
-):  # fmt: skip
-    """Add the scatterers ``start:stop`` (all by default), moved to each angle of
-    ``phis``, to ``grids`` (K, Hp*Wp) by bilinear splatting (in runs of points that keep
-    their data in the cache)."""
-    n = gain.shape[0] if stop < 0 else stop
+def _exact_point(pack, i, phi, k2f, large):
+    """Point ``i`` at angle ``phi`` with libm's ``sin`` and ``cos`` of the carrier
+    phase (and of the tissue's turn where it is ``large``): its value and move."""
+    one = f32(1.0)
+    beta = phi * pack[_P_GAIN, i]
+    if large:
+        sb = math.sin(beta)
+        cb = math.cos(beta) - one
+    else:
+        b2 = beta * beta
+        sb = beta * (one - b2 * f32(1.0 / 6.0))
+        cb = b2 * (b2 * f32(1.0 / 24.0) - f32(0.5))
+    d_x = cb * pack[_P_RHO, i] + sb * pack[_P_TANG, i]
+    d_y = cb * pack[_P_RHO + 1, i] + sb * pack[_P_TANG + 1, i]
+    d_z = cb * pack[_P_RHO + 2, i] + sb * pack[_P_TANG + 2, i]
+    vre = pack[_P_B0, i] + pack[_P_B1, i] * d_y
+    vim = pack[_P_B0 + 1, i] + pack[_P_B1 + 1, i] * d_y
+    ph = k2f * d_z
+    sn = math.sin(ph)
+    cs = math.cos(ph)
+    return vre * cs + vim * sn, vim * cs - vre * sn, d_x, d_z
+
+
+_RUN = 1000  # points per step of the splat (not a power of two: no cache-set aliasing)
+
+
+@fast_jit
+def splat_nodes(grids, pack, cell, phis, k2, inv_dz, inv_dx, wp, large, start, stop):
+    """Add the points ``start:stop`` (the set-up's ``pack`` and ``cell``), moved to each
+    angle of ``phis``, to ``grids`` (K, Hp*Wp) by bilinear splatting.
+
+    In runs of points: per angle one branch-free pass over the run (displacement, beam
+    and carrier update as Taylor series, the new cell and offsets), which LLVM
+    vectorises, then the scattered adds.  A point whose carrier phase changes by more
+    than 1 rad (the needle's neighbours; under 1 rad the series' error is below float32
+    rounding) is evaluated again with libm's functions, and every point where the
+    tissue's turn is ``large``."""
     k = phis.shape[0]
-    run = 2048
     k2f = f32(k2)
     one = f32(1.0)
     sixth = f32(1.0 / 6.0)
@@ -263,43 +304,57 @@ def splat_nodes(
         f32(1 / 40320),
         f32(-1 / 3628800),
     )
-    for a in range(start, n, run):
-        e = min(n, a + run)
+    wp32 = np.int32(wp)
+    tmp = np.empty((5, _RUN + 24), np.float32)  # value (re, im), phase, offsets
+    step = np.empty(_RUN + 24, np.int32)  # the cell's move
+    for a in range(start, stop, _RUN):
+        m = min(stop, a + _RUN) - a
         for kk in range(k):
             phi = phis[kk]
             g = grids[kk]
-            for i in range(a, e):
-                beta = phi * gain[i]
-                if large:
-                    sb = math.sin(beta)
-                    cb = math.cos(beta) - one
-                else:
-                    b2 = beta * beta
-                    sb = beta * (one - b2 * sixth)
-                    cb = b2 * (b2 * c24 - half)
-                d_x = cb * rho[0, i] + sb * tang[0, i]
-                d_y = cb * rho[1, i] + sb * tang[1, i]
-                d_z = cb * rho[2, i] + sb * tang[2, i]
-                v = b0[i] + b1[i] * d_y
-                if phi != 0:
-                    ph = k2f * d_z
-                    if abs(ph) <= one:
-                        # a small phase (all but the needle's neighbours): Taylor series
-                        # to degree 9/10, error below float32 rounding (1/11! at 1 rad)
-                        x2 = ph * ph
-                        sn = ph * (one + x2 * (s3 + x2 * (s5 + x2 * (s7 + x2 * s9))))
-                        cs = one + x2 * (c2 + x2 * (c4 + x2 * (c6 + x2 * (c8 + x2 * c10))))
-                    else:
-                        sn = math.sin(ph)
-                        cs = math.cos(ph)
-                    v = v * np.complex64(complex(cs, -sn))
-                r = fr[i] + d_z * inv_dz
-                c = fc[i] + d_x * inv_dx
+            for t in range(m):
+                i = a + t
+                beta = phi * pack[_P_GAIN, i]
+                b2 = beta * beta
+                sb = beta * (one - b2 * sixth)
+                cb = b2 * (b2 * c24 - half)
+                d_x = cb * pack[_P_RHO, i] + sb * pack[_P_TANG, i]
+                d_y = cb * pack[_P_RHO + 1, i] + sb * pack[_P_TANG + 1, i]
+                d_z = cb * pack[_P_RHO + 2, i] + sb * pack[_P_TANG + 2, i]
+                vre = pack[_P_B0, i] + pack[_P_B1, i] * d_y
+                vim = pack[_P_B0 + 1, i] + pack[_P_B1 + 1, i] * d_y
+                ph = k2f * d_z
+                x2 = ph * ph
+                sn = ph * (one + x2 * (s3 + x2 * (s5 + x2 * (s7 + x2 * s9))))
+                cs = one + x2 * (c2 + x2 * (c4 + x2 * (c6 + x2 * (c8 + x2 * c10))))
+                tmp[0, t] = vre * cs + vim * sn
+                tmp[1, t] = vim * cs - vre * sn
+                tmp[2, t] = ph
+                r = pack[_P_FR, i] + d_z * inv_dz
+                c = pack[_P_FC, i] + d_x * inv_dx
                 sr = np.floor(r)
                 sc = np.floor(c)
-                r -= sr
-                c -= sc
-                j = cell[i] + int(sr) * wp + int(sc)
+                tmp[3, t] = r - sr
+                tmp[4, t] = c - sc
+                step[t] = np.int32(sr) * wp32 + np.int32(sc)
+            for t in range(m):
+                i = a + t
+                vre = tmp[0, t]
+                vim = tmp[1, t]
+                r = tmp[3, t]
+                c = tmp[4, t]
+                j = cell[i] + step[t]
+                if large or abs(tmp[2, t]) > one:
+                    vre, vim, d_x, d_z = _exact_point(pack, i, phi, k2f, large)
+                    if large:
+                        r = pack[_P_FR, i] + d_z * inv_dz
+                        c = pack[_P_FC, i] + d_x * inv_dx
+                        sr = np.floor(r)
+                        sc = np.floor(c)
+                        r -= sr
+                        c -= sc
+                        j = cell[i] + int(sr) * wp + int(sc)
+                v = np.complex64(complex(vre, vim))
                 vr = v * r
                 v0 = v - vr
                 g[j] += v0 - v0 * c
@@ -309,13 +364,11 @@ def splat_nodes(
 
 
 @par_jit
-def splat_stripes(
-    grids, stripes, threads, cell, fr, fc, b0, b1, gain, rho, tang, phis, k2, inv_dz,
-    inv_dx, wp, large,
-):  # fmt: skip
+def splat_stripes(grids, stripes, threads, pack, cell, phis, k2, inv_dz, inv_dx, wp, large):
     """:func:`splat_nodes` over points sorted into horizontal stripes of the grid
-    (``stripes``: the S + 1 bounds of each stripe's points): the even stripes first,
-    then the odd ones, the stripes of each pass on ``threads`` threads at once.
+    (``stripes``: the S + 1 bounds of each stripe's points, indices into ``pack``): the
+    even stripes first, then the odd ones, the stripes of each pass on ``threads``
+    threads at once.
 
     A stripe's points move by under a pixel (the caller checks) and splat onto their
     cell's row and the next, so two stripes of one pass, an odd stripe apart, never add
@@ -328,15 +381,15 @@ def splat_stripes(
             for q in numba.prange(n_pass):
                 i = first + 2 * q
                 splat_nodes(
-                    grids, cell, fr, fc, b0, b1, gain, rho, tang, phis, k2, inv_dz, inv_dx,
-                    wp, large, stripes[i], stripes[i + 1],
+                    grids, pack, cell, phis, k2, inv_dz, inv_dx, wp, large, stripes[i],
+                    stripes[i + 1],
                 )  # fmt: skip
         else:
             for q in range(n_pass):
                 i = first + 2 * q
                 splat_nodes(
-                    grids, cell, fr, fc, b0, b1, gain, rho, tang, phis, k2, inv_dz, inv_dx,
-                    wp, large, stripes[i], stripes[i + 1],
+                    grids, pack, cell, phis, k2, inv_dz, inv_dx, wp, large, stripes[i],
+                    stripes[i + 1],
                 )  # fmt: skip
 
 

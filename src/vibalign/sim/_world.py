@@ -355,13 +355,12 @@ class SimWorld:
             phi_top = float(np.max(np.abs(phis))) if k else 0.0
             apart = pts["stripes_apart"]
             at_row = k
-            for (n, a, b), part in zip(groups, pts["stripes"], strict=True):
-                sub = {name: pts[name][..., a:b] for name in _POINT_FIELDS}
+            for (n, _a, _b), part in zip(groups, pts["stripes"], strict=True):
                 if n >= k:
-                    self._splat_into(work[:k], sub, phis, part, apart)
+                    self._splat_into(work[:k], pts, phis, part, apart)
                     continue
                 rows = work[at_row : at_row + n]
-                self._splat_into(rows, sub, phi_top * chebyshev_nodes(n), part, apart)
+                self._splat_into(rows, pts, phi_top * chebyshev_nodes(n), part, apart)
                 mix[:, at_row : at_row + n] = barycentric_weights(phis / phi_top, n)
                 at_row += n
         if needle:
@@ -690,13 +689,22 @@ class SimWorld:
             )  # fmt: skip
         parts = counts.reshape(len(levels), n_stripes)
         bounds = np.cumsum([0, *parts.sum(axis=1).tolist()]).tolist()
-        pts = {name: work[name][..., : bounds[-1]] for name, _, _ in self._SETUP_FIELDS[2:]}
+        n_kept = bounds[-1]
+        pts = {name: work[name][:n_kept] for name in ("qy", "qz", "base", "cell")}
+        pack = work["pack"]
+        rows = self._kernels.PACK_ROWS_OF
+        pts.update({name: pack[i : i + n, :n_kept] for name, (i, n) in rows.items()})
+        for name in ("gain", "fr", "fc"):
+            pts[name] = pts[name][0]
+        # the whole arrays (C-contiguous, the splat's indices below n_kept): the compiled
+        # splat's point data
+        pts["pack"], pts["cell_all"] = pack, work["cell"]
         pts["groups"] = [
             (n, bounds[i], bounds[i + 1]) for i, n in enumerate(levels) if bounds[i + 1] > bounds[i]
         ]
-        # each group's stripe bounds (relative to the group's start)
+        # each group's stripe bounds (indices of its points)
         pts["stripes"] = [
-            np.concatenate([[0], np.cumsum(parts[i])]).astype(np.int64)
+            bounds[i] + np.concatenate([[0], np.cumsum(parts[i])]).astype(np.int64)
             for i in range(len(levels))
             if bounds[i + 1] > bounds[i]
         ]
@@ -718,10 +726,8 @@ class SimWorld:
     # the compiled slab set-up's outputs, in its argument order (keep and key: scratch)
     _SETUP_FIELDS = (
         ("keep", np.bool_, ()), ("key", np.int64, ()), ("qy", np.float32, ()),
-        ("qz", np.float32, ()), ("gain", np.float32, ()), ("rho", np.float32, (3,)),
-        ("tang", np.float32, (3,)), ("base", np.complex64, ()), ("b0", np.complex64, ()),
-        ("b1", np.complex64, ()), ("cell", np.int64, ()), ("fr", np.float32, ()),
-        ("fc", np.float32, ()),
+        ("qz", np.float32, ()), ("base", np.complex64, ()), ("cell", np.int64, ()),
+        ("pack", np.float32, "rows"),
     )  # fmt: skip
 
     def _setup_workspace(self, n: int) -> dict[str, np.ndarray]:
@@ -733,7 +739,11 @@ class SimWorld:
         got = getattr(self, "_workspace", None)
         if got is None or got["keep"].size < n:
             size = int(n * 1.25) + 1024
-            got = {name: np.empty((*lead, size), dt) for name, dt, lead in self._SETUP_FIELDS}
+            rows = (self._kernels.PACK_ROWS,)
+            got = {
+                name: np.empty((*(rows if lead == "rows" else lead), size), dt)
+                for name, dt, lead in self._SETUP_FIELDS
+            }
             self._workspace = got
         return got
 
@@ -754,39 +764,35 @@ class SimWorld:
         phi_ref = float(np.max(np.abs(phis))) if k else 0.0
         xp = self._xp if self._on_device(exact, False) else np
         out = xp.zeros((k, hp, wp), np.complex64)
-        stripes = pts.get("stripes") or [None] * len(pts["groups"])
-        apart = pts.get("stripes_apart", False)
-        for (n, a, b), part in zip(pts["groups"], stripes, strict=True):
+        if "b0" not in pts:  # the compiled set-up's points, for the GPU or exact splat
+            pack = pts["pack"][:, : pts["cell"].size]
+            b = self._kernels.PACK_ROWS_OF
+            for name in ("b0", "b1"):
+                i = b[name][0]
+                pts[name] = (pack[i] + 1j * pack[i + 1]).astype(np.complex64)
+        for n, a, b in pts["groups"]:
             sub = {name: xp.asarray(pts[name][..., a:b]) for name in _POINT_FIELDS}
             at = phis if n >= k else phi_ref * chebyshev_nodes(n)
-            g = self._tissue_at(sub, at, exact=exact, stripes=part, apart=apart)
+            g = self._tissue_at(sub, at, exact=exact)
             out += g if n >= k else mix_nodes(barycentric_weights(phis / phi_ref, n), g)
         return out
 
     # scatterers per step of _tissue_at: its (nodes x points) arrays stay in the cache
     _SPLAT_CHUNK = 32768
 
-    def _tissue_at(
-        self, pts: dict, phis: np.ndarray, *, exact: bool, stripes=None, apart: bool = False
-    ) -> np.ndarray:
+    def _tissue_at(self, pts: dict, phis: np.ndarray, *, exact: bool) -> np.ndarray:
         """Splat grids ``(K, Hp, Wp)`` of some scatterers at angles ``phis``.
 
         In runs of ``_SPLAT_CHUNK`` scatterers, all angles at once: the per-point
         arithmetic is the same, and the moments are accumulated in the same order
         (:func:`add_cell_moments`), so the grids are those of one pass over all points.
-        The compiled splat takes the points by grid stripe (``stripes``: their bounds,
-        from the compiled set-up), on threads where they lie ``apart`` (see
-        ``splat_stripes``): the grids do not depend on the number of threads.
+        (The compiled path splats in :meth:`_splat_compiled`.)
         """
         hp, wp = self._padded
         k = len(phis)
         n_pts = pts["gain"].shape[-1]
         large = self.scene.coupling * float(np.max(np.abs(phis), initial=0.0)) > 0.3
         device = self._on_device(exact, False)
-        if self._kernels is not None and not exact and not device:
-            grids = np.zeros((k, hp * wp), np.complex64)
-            self._splat_into(grids, pts, phis, stripes, apart)
-            return grids.reshape(k, hp, wp)
         xp = self._xp if device else np
         moments = xp.zeros((4, k * hp * wp), np.complex64)
         moving = bool(np.any(phis != 0.0))
@@ -802,18 +808,18 @@ class SimWorld:
         return combine_cell_moments(moments, k, (hp, wp))
 
     def _splat_into(self, grids, pts: dict, phis: np.ndarray, stripes, apart: bool) -> None:
-        """Add the compiled set-up's points ``pts`` at angles ``phis`` to ``grids``
-        ``(K, Hp*Wp)``, by grid stripe (``stripes``), on threads where they lie ``apart``."""
+        """Add the compiled set-up's points of ``stripes`` (the bounds of a group's
+        stripes) at angles ``phis`` to ``grids`` ``(K, Hp*Wp)``, the stripes on threads
+        where the points lie ``apart``."""
         dz, dx = self._px
         wp = self._padded[1]
         large = self.scene.coupling * float(np.max(np.abs(phis), initial=0.0)) > 0.3
-        args = (
-            pts["cell"], pts["fr"], pts["fc"], pts["b0"], pts["b1"], pts["gain"],
-            pts["rho"], pts["tang"], phis.astype(np.float32), 2.0 * self.imaging.k0_per_mm,
-            np.float32(1.0 / dz), np.float32(1.0 / dx), wp, large,
-        )  # fmt: skip
         with self._kernels.parallel_threads(fft_workers() if apart else 1) as threads:
-            self._kernels.splat_stripes(grids, stripes, threads, *args)
+            self._kernels.splat_stripes(
+                grids, stripes, threads, pts["pack"], pts["cell_all"], phis.astype(np.float32),
+                2.0 * self.imaging.k0_per_mm, np.float32(1.0 / dz), np.float32(1.0 / dx), wp,
+                large,
+            )  # fmt: skip
 
     def _moved_points(self, pts: dict, phis32, exact: bool, large: bool, moving: bool):
         """Cells, fractional offsets and complex values ``(K, N)`` of scatterers at the
