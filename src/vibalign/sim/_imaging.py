@@ -156,7 +156,7 @@ def psf_transfer(shape, pixel_mm, sigma_axial_mm, sigma_lateral_mm) -> np.ndarra
     return np.outer(np.fft.fft(kz), np.fft.fft(kx)).astype(np.complex64)
 
 
-def psf_taps(pixel_mm, sigma_axial_mm, sigma_lateral_mm, *, shape, floor=1e-12):
+def psf_taps(pixel_mm, sigma_axial_mm, sigma_lateral_mm, *, shape, floor=1e-8):
     """The sampled Gaussian envelope PSF of :func:`psf_transfer` as its two separable
     factors, cut where they fall below ``floor`` (float32 resolves 6e-8 of the centre).
 

@@ -86,6 +86,42 @@ def sincos_reduced(ph):
 
 
 @fast_jit
+def add_bilinear(grid, rows, cols, values, h, w):
+    """Add complex point values to ``grid`` (H*W, flat) by bilinear splatting at
+    fractional pixel coordinates; points outside ``[0, H-1) x [0, W-1)`` are dropped
+    (:func:`vibalign.sim._imaging.splat_iq`, added in place)."""
+    for i in range(rows.shape[0]):
+        r = rows[i]
+        c = cols[i]
+        if not (r >= 0 and r < h - 1 and c >= 0 and c < w - 1):
+            continue
+        r0 = int(r)
+        c0 = int(c)
+        fr = f32(r - r0)
+        fc = f32(c - c0)
+        v = np.complex64(values[i])
+        j = r0 * w + c0
+        grid[j] += v * ((1 - fr) * (1 - fc))
+        grid[j + 1] += v * ((1 - fr) * fc)
+        grid[j + w] += v * (fr * (1 - fc))
+        grid[j + w + 1] += v * (fr * fc)
+
+
+@fast_jit
+def near_plane(xyz32, axis, offset, limit, out):
+    """Indices (into ``out``, returned as a count) of the points whose coordinate along
+    ``axis`` minus ``offset`` is within ``limit`` (float32: a coarse cut that the slab
+    set-up refines in float64)."""
+    ax, ay, az = axis[0], axis[1], axis[2]
+    n = 0
+    for i in range(xyz32.shape[0]):
+        q = xyz32[i, 0] * ax + xyz32[i, 1] * ay + xyz32[i, 2] * az - offset
+        out[n] = i
+        n += abs(q) <= limit
+    return n
+
+
+@fast_jit
 def _cut_range(
     j0, j1, xyz, sel, position, rot, turned, ext_cut, row_scale, row_off, col_scale, col_off,
     hp, wp, level_of, stripe_rows, n_stripes, keep, key,
@@ -105,21 +141,19 @@ def _cut_range(
 @fast_jit
 def _setup_range(
     j0, j1, xyz, sel, position, rot, turned, row_scale, row_off, col_scale, col_off, wp,
-    table, bz0, bdz, bdy, extent, amp, gain, rho, tang, k2, keep, key, qy32, qz32, base,
-    cell, pack,
+    table, bz0, bdz, bdy, extent, amp, gain, rho, tang, k2, src, qy32, qz32, base, cell,
+    pack,
 ):  # fmt: skip
-    """Pass 2 of :func:`slab_setup` over candidates ``j0:j1``: each kept one at its
-    place ``key[j]``."""
+    """Pass 2 of :func:`slab_setup` over the places ``j0:j1`` of the kept points, in
+    order (``src``: each place's candidate): the reads follow the candidates' order
+    within a part and the writes are contiguous."""
     nz, ny = table.shape
     two_pi = 2.0 * math.pi
     inv_two_pi = 1.0 / two_pi
     z_top = nz - 1.000001
     inv_dy32 = f32(1.0 / bdy)
-    for j in range(j0, j1):
-        if not keep[j]:
-            continue
-        s = sel[j]
-        m = key[j]
+    for m in range(j0, j1):
+        s = sel[src[m]]
         qx, qy, qz = probe_frame(xyz, s, position, rot, turned)
         rows = qz * row_scale + row_off
         cols = qx * col_scale + col_off
@@ -194,7 +228,7 @@ PACK_ROWS_OF = {
 def slab_setup(
     threads, xyz, sel, position, rot, turned, ext_cut, row_scale, row_off, col_scale,
     col_off, hp, wp, table, bz0, bdz, bdy, extent, amp, gain, rho, tang, k2, level_of,
-    n_levels, stripe_rows, n_stripes, keep, key, qy32, qz32, base, cell, pack,
+    n_levels, stripe_rows, n_stripes, keep, key, src, qy32, qz32, base, cell, pack,
 ):  # fmt: skip
     """Per candidate scatterer: the probe-frame cut and everything the splat needs.
 
@@ -205,7 +239,7 @@ def slab_setup(
     workspace the caller keeps, as fresh arrays of this size cost page faults on every
     pose): qy, qz (float32), base (complex64), cell, and the rows of ``pack``
     (``PACK_ROWS``, n) float32: gain, rho and tang in the probe frame, b0 and b1 (real,
-    imaginary), fr, fc (``keep`` and ``key``: scratch).  The two passes over the
+    imaginary), fr, fc (``keep``, ``key`` and ``src``: scratch).  The two passes over the
     candidates run on ``threads`` threads (each candidate on its own, its place decided
     in order in between: the same arrays whatever the number)."""
     n = sel.shape[0]
@@ -234,20 +268,22 @@ def slab_setup(
     for j in range(n):
         if keep[j]:
             part = key[j]
-            key[j] = start[part]
+            src[start[part]] = j
             start[part] += 1
+    n_kept = start[n_keys - 1]
+    n_chunks = (n_kept + _SETUP_CHUNK - 1) // _SETUP_CHUNK
     if threads > 1:
         for q in numba.prange(n_chunks):
             _setup_range(
-                q * _SETUP_CHUNK, min(n, (q + 1) * _SETUP_CHUNK), xyz, sel, position, rot,
-                turned, row_scale, row_off, col_scale, col_off, wp, table, bz0, bdz, bdy,
-                extent, amp, gain, rho, tang, k2, keep, key, qy32, qz32, base, cell, pack,
+                q * _SETUP_CHUNK, min(n_kept, (q + 1) * _SETUP_CHUNK), xyz, sel, position,
+                rot, turned, row_scale, row_off, col_scale, col_off, wp, table, bz0, bdz, bdy,
+                extent, amp, gain, rho, tang, k2, src, qy32, qz32, base, cell, pack,
             )  # fmt: skip
     else:
         _setup_range(
-            0, n, xyz, sel, position, rot, turned, row_scale, row_off, col_scale, col_off, wp,
-            table, bz0, bdz, bdy, extent, amp, gain, rho, tang, k2, keep, key, qy32, qz32,
-            base, cell, pack,
+            0, n_kept, xyz, sel, position, rot, turned, row_scale, row_off, col_scale, col_off,
+            wp, table, bz0, bdz, bdy, extent, amp, gain, rho, tang, k2, src, qy32, qz32, base,
+            cell, pack,
         )  # fmt: skip
     return counts
 

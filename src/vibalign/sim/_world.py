@@ -550,6 +550,13 @@ class SimWorld:
         _key, tiles = self.tissue.box_tiles(world_c.min(axis=0), world_c.max(axis=0))
         tiles = self._covering_tiles(self._slab_tiles(tiles, y_axis, position))
         box = self._box_basis(tiles, list(tiles))
+        if self._kernels is not None:  # one pass, no (N,) temporaries
+            out = np.empty(box["amp"].size, np.int64)
+            n = self._kernels.near_plane(
+                box["xyz32"], y_axis.astype(np.float32), np.float32(position @ y_axis),
+                np.float32(ext + 0.25), out,
+            )  # fmt: skip
+            return box, out[:n]
         qy = box["xyz32"] @ y_axis.astype(np.float32) - np.float32(position @ y_axis)
         return box, np.flatnonzero(np.abs(qy) <= ext + 0.25)
 
@@ -725,7 +732,8 @@ class SimWorld:
 
     # the compiled slab set-up's outputs, in its argument order (keep and key: scratch)
     _SETUP_FIELDS = (
-        ("keep", np.bool_, ()), ("key", np.int64, ()), ("qy", np.float32, ()),
+        ("keep", np.bool_, ()), ("key", np.int64, ()), ("src", np.int64, ()),
+        ("qy", np.float32, ()),
         ("qz", np.float32, ()), ("base", np.complex64, ()), ("cell", np.int64, ()),
         ("pack", np.float32, "rows"),
     )  # fmt: skip
@@ -914,7 +922,11 @@ class SimWorld:
             q = q[keep]
             vals = (self._needle_gain * ramp[keep]) * self._beam(q[:, 1], q[:, 2])
             vals = vals * _carrier(k2 * q[:, 2])
-            one = splat_iq(q[:, 2] / dz + row0, q[:, 0] / dx + col0, vals, (hp, wp))
+            rows, cols = q[:, 2] / dz + row0, q[:, 0] / dx + col0
+            if self._kernels is not None and not static and grids.flags.c_contiguous:
+                self._kernels.add_bilinear(grids[k].reshape(-1), rows, cols, vals, hp, wp)
+                continue
+            one = splat_iq(rows, cols, vals, (hp, wp))
             if static:
                 grids += one[None]
             else:
