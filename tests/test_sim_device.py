@@ -52,6 +52,25 @@ def test_device_path_with_numpy_gives_the_cpu_images(monkeypatch):
     assert float(np.abs(iq_cpu).max()) > 0
 
 
+def test_device_path_after_the_compiled_set_up(monkeypatch):
+    """With the numba kernels installed the slab set-up is compiled (its point data
+    packed as float32 rows) and the GPU splat takes its complex weights from there: the
+    frames are the CPU path's within float32 rounding."""
+    pytest.importorskip("numba")
+    cpu, _ = _frames(monkeypatch, device=False)
+    monkeypatch.undo()
+    monkeypatch.setattr(_world, "sim_array_module", lambda: np)
+    monkeypatch.setenv("VIBALIGN_SIM_KERNELS", "numba")
+    w = SimWorld.create(seed=3, preset="small")
+    assert w._kernels is not None and w._xp is np
+    w.misalign(offset_mm=0.8, rotation_deg=2.0)
+    out = [w.source.acquire(20).frames]
+    w.robot.move(ProbeMove.along("rotation", -1.0))
+    out.append(w.source.acquire(20).frames)
+    diff = np.abs(np.stack(out).astype(int) - cpu.astype(int))
+    assert diff.max() <= 1 and np.mean(diff > 0) < 1e-3
+
+
 def test_scatter_add_sums_repeated_indices_like_add_at():
     rng = np.random.default_rng(0)
     idx = rng.integers(0, 50, 2000)

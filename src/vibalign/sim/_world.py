@@ -700,9 +700,9 @@ class SimWorld:
         pts = {name: work[name][:n_kept] for name in ("qy", "qz", "base", "cell")}
         pack = work["pack"]
         rows = self._kernels.PACK_ROWS_OF
-        pts.update({name: pack[i : i + n, :n_kept] for name, (i, n) in rows.items()})
-        for name in ("gain", "fr", "fc"):
-            pts[name] = pts[name][0]
+        for name in ("gain", "rho", "tang", "fr", "fc"):
+            i, n = rows[name]
+            pts[name] = pack[i, :n_kept] if n == 1 else pack[i : i + n, :n_kept]
         # the whole arrays (C-contiguous, the splat's indices below n_kept): the compiled
         # splat's point data
         pts["pack"], pts["cell_all"] = pack, work["cell"]
