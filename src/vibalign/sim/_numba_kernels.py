@@ -124,9 +124,10 @@ def near_plane(xyz32, axis, offset, limit, out):
 @fast_jit
 def _cut_range(
     j0, j1, xyz, sel, position, rot, turned, ext_cut, row_scale, row_off, col_scale, col_off,
-    hp, wp, level_of, stripe_rows, n_stripes, keep, key,
+    hp, wp, level_of, stripe_rows, n_stripes, keep, key, count,
 ):  # fmt: skip
-    """Pass 1 of :func:`slab_setup` over candidates ``j0:j1``: kept or not, and the part."""
+    """Pass 1 of :func:`slab_setup` over candidates ``j0:j1``: kept or not, the part,
+    and the count kept per part (``count``)."""
     for j in range(j0, j1):
         s = sel[j]
         qx, qy, qz = probe_frame(xyz, s, position, rot, turned)
@@ -136,6 +137,20 @@ def _cut_range(
         keep[j] = inside and cols >= 1 and cols < wp - 2
         if keep[j]:
             key[j] = level_of[s] * n_stripes + min(int(rows) // stripe_rows, n_stripes - 1)
+    for j in range(j0, j1):
+        if keep[j]:
+            count[key[j]] += 1
+
+
+@fast_jit
+def _place_range(j0, j1, keep, key, at, src):
+    """The kept candidates ``j0:j1`` at their places: ``src[place] = j`` (``at``: the
+    chunk's next place in each part)."""
+    for j in range(j0, j1):
+        if keep[j]:
+            part = key[j]
+            src[at[part]] = j
+            at[part] += 1
 
 
 @fast_jit
@@ -146,19 +161,26 @@ def _setup_range(
 ):  # fmt: skip
     """Pass 2 of :func:`slab_setup` over the places ``j0:j1`` of the kept points, in
     order (``src``: each place's candidate): the reads follow the candidates' order
-    within a part and the writes are contiguous."""
+    within a part and the writes are contiguous.  Three sub-passes: the gathers, the
+    contiguous branch-free arithmetic (cell, carrier: vectorised), the beam's table
+    (measured side by side: 17.9 -> 16.7 ms a pose on one thread, default preset)."""
     nz, ny = table.shape
     two_pi = 2.0 * math.pi
     inv_two_pi = 1.0 / two_pi
     z_top = nz - 1.000001
     inv_dy32 = f32(1.0 / bdy)
-    for m in range(j0, j1):
+    n = j1 - j0
+    # pass 1, gathers: the points' positions (probe frame), amplitudes, shear basis
+    q = np.empty((3, n), np.float64)
+    amp_t = np.empty(n, np.float32)
+    for t in range(n):
+        m = j0 + t
         s = sel[src[m]]
         qx, qy, qz = probe_frame(xyz, s, position, rot, turned)
-        rows = qz * row_scale + row_off
-        cols = qx * col_scale + col_off
-        qy32[m] = qy
-        qz32[m] = qz
+        q[0, t] = qx
+        q[1, t] = qy
+        q[2, t] = qz
+        amp_t[t] = amp[s]
         pack[_P_GAIN, m] = gain[s]
         for c in range(3):
             if turned:
@@ -171,7 +193,33 @@ def _setup_range(
                 tv = tang[s, c]
             pack[_P_RHO + c, m] = rv
             pack[_P_TANG + c, m] = tv
-        # elevation beam: bilinear in (|y|, z), slope along |y| with the sign of y
+    # pass 2, contiguous and branch-free (vectorised): cell, carrier
+    for t in range(n):
+        m = j0 + t
+        qx = q[0, t]
+        qy = q[1, t]
+        qz = q[2, t]
+        rows = qz * row_scale + row_off
+        cols = qx * col_scale + col_off
+        qy32[m] = qy
+        qz32[m] = qz
+        r0 = np.floor(rows)
+        c0 = np.floor(cols)
+        cell[m] = int(r0) * wp + int(c0)
+        pack[_P_FR, m] = rows - r0
+        pack[_P_FC, m] = cols - c0
+        # depth carrier exp(-i k2 qz): reduced in float64, evaluated in float32
+        ph = k2 * qz
+        ph = f32(ph - math.floor(ph * inv_two_pi + 0.5) * two_pi)
+        a = amp_t[t]
+        sn, cs = sincos_reduced(ph)
+        pack[_P_B1, m] = a * cs  # the carrier, for pass 3
+        pack[_P_B1 + 1, m] = -(a * sn)
+    # pass 3: the elevation beam, bilinear in (|y|, z), slope along |y| with y's sign
+    for t in range(n):
+        m = j0 + t
+        qy = q[1, t]
+        qz = q[2, t]
         ay = abs(qy)
         fy = ay / bdy
         fz = (qz - bz0) / bdz
@@ -191,12 +239,7 @@ def _setup_range(
         else:
             w0 = np.complex64(0)
             wy = np.complex64(0)
-        # depth carrier exp(-i k2 qz): reduced in float64, evaluated in float32
-        ph = k2 * qz
-        ph = f32(ph - math.floor(ph * inv_two_pi + 0.5) * two_pi)
-        a = amp[s]
-        sn, cs = sincos_reduced(ph)
-        bv = np.complex64(complex(a * cs, -(a * sn)))
+        bv = np.complex64(complex(pack[_P_B1, m], pack[_P_B1 + 1, m]))
         base[m] = bv
         v0 = bv * w0
         v1 = bv * wy
@@ -204,11 +247,6 @@ def _setup_range(
         pack[_P_B0 + 1, m] = v0.imag
         pack[_P_B1, m] = v1.real
         pack[_P_B1 + 1, m] = v1.imag
-        r0 = np.floor(rows)
-        c0 = np.floor(cols)
-        cell[m] = int(r0) * wp + int(c0)
-        pack[_P_FR, m] = rows - r0
-        pack[_P_FC, m] = cols - c0
 
 
 _SETUP_CHUNK = 16384  # candidates per parallel step of the slab set-up
@@ -243,41 +281,51 @@ def slab_setup(
     candidates run on ``threads`` threads (each candidate on its own, its place decided
     in order in between: the same arrays whatever the number)."""
     n = sel.shape[0]
-    n_chunks = (n + _SETUP_CHUNK - 1) // _SETUP_CHUNK
+    # one step on one thread, else steps of _SETUP_CHUNK candidates (the same arrays)
+    size = _SETUP_CHUNK if threads > 1 else max(n, 1)
+    n_chunks = (n + size - 1) // size
+    n_keys = n_levels * n_stripes
+    # pass 1: kept or not and the part, with each step's count per part
+    at = np.zeros((n_chunks, n_keys), np.int64)
     if threads > 1:
         for q in numba.prange(n_chunks):
             _cut_range(
-                q * _SETUP_CHUNK, min(n, (q + 1) * _SETUP_CHUNK), xyz, sel, position, rot,
-                turned, ext_cut, row_scale, row_off, col_scale, col_off, hp, wp, level_of,
-                stripe_rows, n_stripes, keep, key,
+                q * size, min(n, (q + 1) * size), xyz, sel, position, rot, turned, ext_cut,
+                row_scale, row_off, col_scale, col_off, hp, wp, level_of, stripe_rows,
+                n_stripes, keep, key, at[q],
             )  # fmt: skip
     else:
-        _cut_range(
-            0, n, xyz, sel, position, rot, turned, ext_cut, row_scale, row_off, col_scale,
-            col_off, hp, wp, level_of, stripe_rows, n_stripes, keep, key,
-        )  # fmt: skip
-    # in order: the size of each part, then each kept candidate's place (into key)
-    n_keys = n_levels * n_stripes
+        for q in range(n_chunks):
+            _cut_range(
+                q * size, min(n, (q + 1) * size), xyz, sel, position, rot, turned, ext_cut,
+                row_scale, row_off, col_scale, col_off, hp, wp, level_of, stripe_rows,
+                n_stripes, keep, key, at[q],
+            )  # fmt: skip
+    # each step's first place in each part (the parts in order, each in candidate order)
     counts = np.zeros(n_keys, np.int64)
-    for j in range(n):
-        if keep[j]:
-            counts[key[j]] += 1
-    start = np.zeros(n_keys, np.int64)
-    for lv in range(1, n_keys):
-        start[lv] = start[lv - 1] + counts[lv - 1]
-    for j in range(n):
-        if keep[j]:
-            part = key[j]
-            src[start[part]] = j
-            start[part] += 1
-    n_kept = start[n_keys - 1]
-    n_chunks = (n_kept + _SETUP_CHUNK - 1) // _SETUP_CHUNK
+    for q in range(n_chunks):
+        for part in range(n_keys):
+            counts[part] += at[q, part]
+    start = 0
+    for part in range(n_keys):
+        for q in range(n_chunks):
+            c = at[q, part]
+            at[q, part] = start
+            start += c
+    n_kept = start
     if threads > 1:
         for q in numba.prange(n_chunks):
+            _place_range(q * size, min(n, (q + 1) * size), keep, key, at[q], src)
+    else:
+        for q in range(n_chunks):
+            _place_range(q * size, min(n, (q + 1) * size), keep, key, at[q], src)
+    # pass 2: each kept point at its place
+    if threads > 1:
+        for q in numba.prange((n_kept + size - 1) // size):
             _setup_range(
-                q * _SETUP_CHUNK, min(n_kept, (q + 1) * _SETUP_CHUNK), xyz, sel, position,
-                rot, turned, row_scale, row_off, col_scale, col_off, wp, table, bz0, bdz, bdy,
-                extent, amp, gain, rho, tang, k2, src, qy32, qz32, base, cell, pack,
+                q * size, min(n_kept, (q + 1) * size), xyz, sel, position, rot, turned,
+                row_scale, row_off, col_scale, col_off, wp, table, bz0, bdz, bdy, extent, amp,
+                gain, rho, tang, k2, src, qy32, qz32, base, cell, pack,
             )  # fmt: skip
     else:
         _setup_range(
