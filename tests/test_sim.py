@@ -626,3 +626,20 @@ def test_numba_threads_do_not_change_the_images(monkeypatch):
     for (n0, f0), (n1, f1), s in zip(serial, threaded, (4, 5), strict=True):
         assert np.array_equal(n0, n1) and np.array_equal(f0, f1)
         assert np.array_equal(n0, together[s][0]) and np.array_equal(f0, together[s][1])
+
+
+def test_compiled_near_plane_cut_is_the_same_on_any_number_of_threads():
+    """The compiled coarse cut of the slab's candidates: numpy's selection, in order, on
+    one thread or several (each step writes its points at its own place)."""
+    pytest.importorskip("numba")
+    from vibalign.sim import _numba_kernels as k
+
+    rng = np.random.default_rng(2)
+    pts = rng.normal(size=(300_001, 3)).astype(np.float32)
+    axis = np.array([0.1, 0.99, 0.05], np.float32)
+    want = np.flatnonzero(np.abs(pts @ axis - np.float32(0.2)) <= np.float32(0.5))
+    for threads in (1, 2, 3):
+        out = np.full(len(pts), -1, np.int64)
+        n = k.near_plane(threads, pts, axis, np.float32(0.2), np.float32(0.5), out)
+        assert n == want.size
+        np.testing.assert_array_equal(out[:n], want)

@@ -108,17 +108,60 @@ def add_bilinear(grid, rows, cols, values, h, w):
 
 
 @fast_jit
-def near_plane(xyz32, axis, offset, limit, out):
-    """Indices (into ``out``, returned as a count) of the points whose coordinate along
-    ``axis`` minus ``offset`` is within ``limit`` (float32: a coarse cut that the slab
-    set-up refines in float64)."""
-    ax, ay, az = axis[0], axis[1], axis[2]
-    n = 0
-    for i in range(xyz32.shape[0]):
+def _near_flags(xyz32, i0, i1, ax, ay, az, offset, limit, near):
+    """``near[i]`` for points ``i0:i1`` (see :func:`near_plane`): their count."""
+    c = 0
+    for i in range(i0, i1):
         q = xyz32[i, 0] * ax + xyz32[i, 1] * ay + xyz32[i, 2] * az - offset
-        out[n] = i
-        n += abs(q) <= limit
-    return n
+        near[i] = abs(q) <= limit
+        c += near[i]
+    return c
+
+
+@fast_jit
+def _near_write(near, i0, i1, out, at):
+    """The indices ``i0 <= i < i1`` where ``near[i]``, written from ``out[at]``."""
+    n = at
+    for i in range(i0, i1):
+        if near[i]:  # (an unconditional store would reach the next step's first place)
+            out[n] = i
+            n += 1
+
+
+_NEAR_CHUNK = 65536  # points per parallel step of near_plane
+
+
+@par_jit
+def near_plane(threads, xyz32, axis, offset, limit, out):
+    """Indices (into ``out``, in order; returned as a count) of the points whose
+    coordinate along ``axis`` minus ``offset`` is within ``limit`` (float32: a coarse
+    cut that the slab set-up refines in float64).  On ``threads`` threads: each step
+    flags and counts its points, then writes them at its place (the same indices
+    whatever the number)."""
+    ax, ay, az = axis[0], axis[1], axis[2]
+    n = xyz32.shape[0]
+    near = np.empty(n, np.bool_)
+    n_chunks = (n + _NEAR_CHUNK - 1) // _NEAR_CHUNK
+    counts = np.zeros(n_chunks, np.int64)
+    if threads > 1:
+        for q in numba.prange(n_chunks):
+            i0 = q * _NEAR_CHUNK
+            i1 = min(n, i0 + _NEAR_CHUNK)
+            counts[q] = _near_flags(xyz32, i0, i1, ax, ay, az, offset, limit, near)
+    else:
+        counts[:] = 0
+        if n:
+            counts[0] = _near_flags(xyz32, 0, n, ax, ay, az, offset, limit, near)
+    starts = np.zeros(n_chunks, np.int64)
+    for q in range(1, n_chunks):
+        starts[q] = starts[q - 1] + counts[q - 1]
+    if threads > 1:
+        for q in numba.prange(n_chunks):
+            i0 = q * _NEAR_CHUNK
+            _near_write(near, i0, min(n, i0 + _NEAR_CHUNK), out, starts[q])
+    else:
+        _near_write(near, 0, n, out, 0)
+    return counts.sum()
 
 
 @fast_jit

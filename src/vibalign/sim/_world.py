@@ -552,10 +552,11 @@ class SimWorld:
         box = self._box_basis(tiles, list(tiles))
         if self._kernels is not None:  # one pass, no (N,) temporaries
             out = np.empty(box["amp"].size, np.int64)
-            n = self._kernels.near_plane(
-                box["xyz32"], y_axis.astype(np.float32), np.float32(position @ y_axis),
-                np.float32(ext + 0.25), out,
-            )  # fmt: skip
+            with self._kernels.parallel_threads(fft_workers()) as threads:  # the same indices
+                n = self._kernels.near_plane(
+                    threads, box["xyz32"], y_axis.astype(np.float32),
+                    np.float32(position @ y_axis), np.float32(ext + 0.25), out,
+                )  # fmt: skip
             return box, out[:n]
         qy = box["xyz32"] @ y_axis.astype(np.float32) - np.float32(position @ y_axis)
         return box, np.flatnonzero(np.abs(qy) <= ext + 0.25)
