@@ -532,21 +532,33 @@ def _psf_one(work, mix_q, dst, acc, ext, tmp, kz, kx, r0, c0):
     w2 = dst.shape[1]
     rz = kz.shape[0] // 2
     rx = kx.shape[0] // 2
-    n_ext = ext.shape[0] // 2
+    n_ext2 = ext.shape[0]
+    a0 = 2 * (c0 - rx)
+    inside = c0 - rx >= 0 and c0 + dst.shape[1] // 2 + rx <= wp  # no column wraps
     for i in range(tmp.shape[0]):
         r = (r0 - rz + i) % hp
-        for c in range(wp2):
-            acc[c] = 0
-        for s in range(n_s):
-            m = mix_q[s]
-            if m != 0:
-                row = work[s, r]
-                for c in range(wp2):
-                    acc[c] += m * row[c]
-        for c in range(n_ext):  # the row's columns c0 - rx .. c0 + w + rx, wrapped
-            q = (c0 - rx + c) % wp
-            ext[2 * c] = acc[2 * q]
-            ext[2 * c + 1] = acc[2 * q + 1]
+        if inside:  # mix only the columns c0 - rx .. c0 + w + rx, straight into ext
+            for c in range(n_ext2):
+                ext[c] = 0
+            for s in range(n_s):
+                m = mix_q[s]
+                if m != 0:
+                    row = work[s, r]
+                    for c in range(n_ext2):
+                        ext[c] += m * row[a0 + c]
+        else:
+            for c in range(wp2):
+                acc[c] = 0
+            for s in range(n_s):
+                m = mix_q[s]
+                if m != 0:
+                    row = work[s, r]
+                    for c in range(wp2):
+                        acc[c] += m * row[c]
+            for c in range(n_ext2 // 2):  # the row's columns c0 - rx .. c0 + w + rx, wrapped
+                q = (c0 - rx + c) % wp
+                ext[2 * c] = acc[2 * q]
+                ext[2 * c + 1] = acc[2 * q + 1]
         t = tmp[i]
         for c in range(w2):
             t[c] = 0
