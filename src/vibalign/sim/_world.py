@@ -344,6 +344,10 @@ class SimWorld:
         pts = self._tissue_points(rotation, position, phis) if tissue else None
         groups = pts["groups"] if tissue else []
         total = k + sum(n for n, _a, _b in groups if n < k)
+        # a needle echo that does not change with the angle is one more grid, mixed
+        # into every image with weight 1 (not added to each of them)
+        static_needle = needle and self._needle_is_static()
+        total += static_needle
         size = total * hp * wp
         if self._grid_work is None or self._grid_work.size < size:
             self._grid_work = np.empty(size, np.complex64)
@@ -363,7 +367,10 @@ class SimWorld:
                 self._splat_into(rows, pts, phi_top * chebyshev_nodes(n), part, apart)
                 mix[:, at_row : at_row + n] = barycentric_weights(phis / phi_top, n)
                 at_row += n
-        if needle:
+        if static_needle:
+            mix[:, -1] = 1.0
+            self._needle_grids(work[-1:].reshape(1, hp, wp), rotation, position, phis, phi_ref)
+        elif needle:
             self._needle_grids(work[:k].reshape(k, hp, wp), rotation, position, phis, phi_ref)
         return work.reshape(total, hp, wp), mix
 
@@ -895,6 +902,11 @@ class SimWorld:
                 vals = vals * _carrier(k2 * disp[:, 2])
             grids[k] += splat_iq(moved[:, 2] / dz + row0, moved[:, 0] / dx + col0, vals, (hp, wp))
 
+    def _needle_is_static(self) -> bool:
+        """The needle's echo is the same at every motor angle (it does not turn with the
+        shaft and does not wobble)."""
+        return not self.scene.needle_echo_rotates and not self.nuisance.wobble_mm
+
     def _needle_grids(self, grids, rotation, position, phis, phi_ref) -> None:
         """Add the needle's surface reflectors to the splat grids."""
         im, sc = self.imaging, self.scene
@@ -904,7 +916,7 @@ class SimWorld:
         k2 = 2.0 * im.k0_per_mm
         col0 = 0.5 * im.width_mm / dx - 0.5 + self._mx
         row0 = -im.depth_range_mm[0] / dz + self._mz
-        static = not sc.needle_echo_rotates and not self.nuisance.wobble_mm
+        static = self._needle_is_static()
         for k, phi in enumerate(phis):
             if static and k > 0:
                 break
@@ -924,7 +936,11 @@ class SimWorld:
             vals = (self._needle_gain * ramp[keep]) * self._beam(q[:, 1], q[:, 2])
             vals = vals * _carrier(k2 * q[:, 2])
             rows, cols = q[:, 2] / dz + row0, q[:, 0] / dx + col0
-            if self._kernels is not None and not static and grids.flags.c_contiguous:
+            if (
+                self._kernels is not None
+                and grids.flags.c_contiguous
+                and (not static or len(grids) == 1)
+            ):
                 self._kernels.add_bilinear(grids[k].reshape(-1), rows, cols, vals, hp, wp)
                 continue
             one = splat_iq(rows, cols, vals, (hp, wp))
