@@ -85,6 +85,19 @@ def sincos_reduced(ph):
     return f32(2.0 * s * c), f32((c - s) * (c + s))
 
 
+@par_jit
+def fill_zero(a, threads):
+    """``a[...] = 0`` for a flat float32 array, in steps on ``threads`` threads."""
+    n = a.shape[0]
+    step = 1 << 18
+    n_steps = (n + step - 1) // step
+    if threads > 1:
+        for q in numba.prange(n_steps):
+            a[q * step : min(n, (q + 1) * step)] = 0
+    else:
+        a[:] = 0
+
+
 @fast_jit
 def add_bilinear(grid, rows, cols, values, h, w):
     """Add complex point values to ``grid`` (H*W, flat) by bilinear splatting at

@@ -352,7 +352,8 @@ class SimWorld:
         if self._grid_work is None or self._grid_work.size < size:
             self._grid_work = np.empty(size, np.complex64)
         work = self._grid_work[:size].reshape(total, hp * wp)
-        work[...] = 0
+        with self._kernels.parallel_threads(fft_workers()) as threads:
+            self._kernels.fill_zero(work.reshape(-1).view(np.float32), threads)
         mix = np.zeros((k, total), np.float32)
         mix[:, :k] = np.eye(k, dtype=np.float32)
         if tissue:
