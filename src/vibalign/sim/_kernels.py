@@ -9,7 +9,11 @@ numba installed (``pip install "vibalign[fast]"``) and ``VIBALIGN_SIM_KERNELS=nu
   weight and slope, depth carrier, splat cell), one pass per scatterer instead of some
   thirty numpy passes;
 * the tissue splat at the Chebyshev nodes (shear displacement, beam and carrier update,
-  bilinear splat), without the four moment grids of the numpy path;
+  bilinear splat), without the four moment grids of the numpy path: per run of points a
+  branch-free pass that LLVM vectorises, then the scattered adds;
+* the PSF as a direct separable convolution (11 x 17 taps at the default preset) of
+  the rows and columns returned, instead of the padded grids' batched FFT, with the node
+  groups interpolated to the render's angles in the same pass;
 * the grey frames (node mixing, noise, log compression, rounding) in one pass over
   rows of pixels, the ``(T, H, W)`` IQ stack never formed where no rigid motion
   shifts the frames, and a vectorised series for the ``log``.
@@ -18,7 +22,8 @@ They do the numpy path's arithmetic in the same precisions (float64 positions,
 float32 displacements and weights), but not always in the same order (the splat adds
 the four corners directly instead of combining moments; the depth carrier's
 ``sin``/``cos`` are a series within float32 rounding, and a carrier phase under 1 rad
-is a Taylor series; the frames' log is within 3 ulps, not numpy's), so the images and
+is a Taylor series; the PSF is summed directly, not by FFT; the frames' log is within 3
+ulps, not numpy's), so the images and
 grey levels agree to float32 rounding (a grey level apart in under 0.1 % of pixels),
 not bit for bit (``tests/test_sim.py`` checks the agreement when numba is installed).
 The kernels are compiled on first use and cached next to this file (numba's

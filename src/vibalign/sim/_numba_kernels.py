@@ -28,6 +28,10 @@ fast_jit = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath=_FAS
 # kernels with a prange over independent parts (numba's threads; one thread inside a
 # parallel task, every core in a lone process: ``vibalign.energy._core.fft_workers``)
 _PARALLEL = {"cache": True, "nogil": True, "error_model": "numpy", "parallel": True}
+# In these, only the prange loops may be parallel: numba turns an array expression, a
+# slice assignment, np.zeros or a reduction into a parallel loop even in the serial
+# branch, which inside a one-thread benchmark task wakes numba's pool on cores the other
+# tasks hold (measured: without them `benchmark paper` took 83 s instead of 111)
 par_jit = numba.njit(fastmath=_FASTMATH, **_PARALLEL)
 par_ieee_jit = numba.njit(**_PARALLEL)  # parallel, IEEE arithmetic (the grey levels)
 
@@ -95,7 +99,8 @@ def fill_zero(a, threads):
         for q in numba.prange(n_steps):
             a[q * step : min(n, (q + 1) * step)] = 0
     else:
-        a[:] = 0
+        for i in range(n):
+            a[i] = 0
 
 
 @fast_jit
@@ -139,6 +144,7 @@ def _near_write(near, i0, i1, out, at):
         if near[i]:  # (an unconditional store would reach the next step's first place)
             out[n] = i
             n += 1
+    return n - at
 
 
 _NEAR_CHUNK = 65536  # points per parallel step of near_plane
@@ -154,27 +160,24 @@ def near_plane(threads, xyz32, axis, offset, limit, out):
     ax, ay, az = axis[0], axis[1], axis[2]
     n = xyz32.shape[0]
     near = np.empty(n, np.bool_)
+    if threads <= 1:
+        _near_flags(xyz32, 0, n, ax, ay, az, offset, limit, near)
+        return _near_write(near, 0, n, out, 0)
     n_chunks = (n + _NEAR_CHUNK - 1) // _NEAR_CHUNK
-    counts = np.zeros(n_chunks, np.int64)
-    if threads > 1:
-        for q in numba.prange(n_chunks):
-            i0 = q * _NEAR_CHUNK
-            i1 = min(n, i0 + _NEAR_CHUNK)
-            counts[q] = _near_flags(xyz32, i0, i1, ax, ay, az, offset, limit, near)
-    else:
-        counts[:] = 0
-        if n:
-            counts[0] = _near_flags(xyz32, 0, n, ax, ay, az, offset, limit, near)
-    starts = np.zeros(n_chunks, np.int64)
-    for q in range(1, n_chunks):
-        starts[q] = starts[q - 1] + counts[q - 1]
-    if threads > 1:
-        for q in numba.prange(n_chunks):
-            i0 = q * _NEAR_CHUNK
-            _near_write(near, i0, min(n, i0 + _NEAR_CHUNK), out, starts[q])
-    else:
-        _near_write(near, 0, n, out, 0)
-    return counts.sum()
+    counts = np.empty(n_chunks, np.int64)
+    for q in numba.prange(n_chunks):
+        i0 = q * _NEAR_CHUNK
+        i1 = min(n, i0 + _NEAR_CHUNK)
+        counts[q] = _near_flags(xyz32, i0, i1, ax, ay, az, offset, limit, near)
+    starts = np.empty(n_chunks, np.int64)
+    total = 0
+    for q in range(n_chunks):
+        starts[q] = total
+        total += counts[q]
+    for q in numba.prange(n_chunks):
+        i0 = q * _NEAR_CHUNK
+        _near_write(near, i0, min(n, i0 + _NEAR_CHUNK), out, starts[q])
+    return total
 
 
 @fast_jit
@@ -342,7 +345,10 @@ def slab_setup(
     n_chunks = (n + size - 1) // size
     n_keys = n_levels * n_stripes
     # pass 1: kept or not and the part, with each step's count per part
-    at = np.zeros((n_chunks, n_keys), np.int64)
+    at = np.empty((n_chunks, n_keys), np.int64)
+    for q in range(n_chunks):
+        for part in range(n_keys):
+            at[q, part] = 0
     if threads > 1:
         for q in numba.prange(n_chunks):
             _cut_range(
@@ -358,9 +364,10 @@ def slab_setup(
                 n_stripes, keep, key, at[q],
             )  # fmt: skip
     # each step's first place in each part (the parts in order, each in candidate order)
-    counts = np.zeros(n_keys, np.int64)
-    for q in range(n_chunks):
-        for part in range(n_keys):
+    counts = np.empty(n_keys, np.int64)
+    for part in range(n_keys):
+        counts[part] = 0
+        for q in range(n_chunks):
             counts[part] += at[q, part]
     start = 0
     for part in range(n_keys):
