@@ -399,6 +399,19 @@ def slab_setup(
     return counts
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy", fastmath=_FASTMATH, inline="always")
+def _moved_point(pack, i, sb, cb):
+    """Point ``i`` turned by ``(sin, cos - 1) = (sb, cb)`` about the shaft: its lateral
+    and axial displacement and its value (the beam's first-order change with the
+    elevation displacement), before the carrier's change."""
+    d_x = cb * pack[_P_RHO, i] + sb * pack[_P_TANG, i]
+    d_y = cb * pack[_P_RHO + 1, i] + sb * pack[_P_TANG + 1, i]
+    d_z = cb * pack[_P_RHO + 2, i] + sb * pack[_P_TANG + 2, i]
+    vre = pack[_P_B0, i] + pack[_P_B1, i] * d_y
+    vim = pack[_P_B0 + 1, i] + pack[_P_B1 + 1, i] * d_y
+    return d_x, d_z, vre, vim
+
+
 @fast_jit
 def _exact_point(pack, i, phi, k2f, large):
     """Point ``i`` at angle ``phi`` with libm's ``sin`` and ``cos`` of the carrier
@@ -412,11 +425,7 @@ def _exact_point(pack, i, phi, k2f, large):
         b2 = beta * beta
         sb = beta * (one - b2 * f32(1.0 / 6.0))
         cb = b2 * (b2 * f32(1.0 / 24.0) - f32(0.5))
-    d_x = cb * pack[_P_RHO, i] + sb * pack[_P_TANG, i]
-    d_y = cb * pack[_P_RHO + 1, i] + sb * pack[_P_TANG + 1, i]
-    d_z = cb * pack[_P_RHO + 2, i] + sb * pack[_P_TANG + 2, i]
-    vre = pack[_P_B0, i] + pack[_P_B1, i] * d_y
-    vim = pack[_P_B0 + 1, i] + pack[_P_B1 + 1, i] * d_y
+    d_x, d_z, vre, vim = _moved_point(pack, i, sb, cb)
     ph = k2f * d_z
     sn = math.sin(ph)
     cs = math.cos(ph)
@@ -465,11 +474,7 @@ def splat_nodes(grids, pack, cell, phis, k2, inv_dz, inv_dx, wp, large, start, s
                 b2 = beta * beta
                 sb = beta * (one - b2 * sixth)
                 cb = b2 * (b2 * c24 - half)
-                d_x = cb * pack[_P_RHO, i] + sb * pack[_P_TANG, i]
-                d_y = cb * pack[_P_RHO + 1, i] + sb * pack[_P_TANG + 1, i]
-                d_z = cb * pack[_P_RHO + 2, i] + sb * pack[_P_TANG + 2, i]
-                vre = pack[_P_B0, i] + pack[_P_B1, i] * d_y
-                vim = pack[_P_B0 + 1, i] + pack[_P_B1 + 1, i] * d_y
+                d_x, d_z, vre, vim = _moved_point(pack, i, sb, cb)
                 ph = k2f * d_z
                 x2 = ph * ph
                 sn = ph * (one + x2 * (s3 + x2 * (s5 + x2 * (s7 + x2 * s9))))
@@ -541,14 +546,27 @@ def splat_stripes(grids, stripes, threads, pack, cell, phis, k2, inv_dz, inv_dx,
 
 
 @fast_jit
+def _mix_grid_row(out, work, mix_q, r, a0):
+    """``out`` = ``sum_s mix_q[s] work[s, r, a0 : a0 + len(out)]`` (the zero weights
+    skipped)."""
+    n = out.shape[0]
+    for c in range(n):
+        out[c] = 0
+    for s in range(work.shape[0]):
+        m = mix_q[s]
+        if m != 0:
+            row = work[s, r]
+            for c in range(n):
+                out[c] += m * row[a0 + c]
+
+
+@fast_jit
 def _psf_one(work, mix_q, dst, acc, ext, tmp, kz, kx, r0, c0):
     """One node: ``dst`` (h, 2w) = rows ``r0:r0+h``, columns ``c0:c0+w`` of the circular
     convolution of ``sum_s mix_q[s] work[s]`` (S, Hp, 2 Wp; complex as float32 pairs)
     with ``kz (x) kx``, the mixed rows formed one at a time."""
-    n_s = work.shape[0]
     hp = work.shape[1]
-    wp2 = work.shape[2]
-    wp = wp2 // 2
+    wp = work.shape[2] // 2
     w2 = dst.shape[1]
     rz = kz.shape[0] // 2
     rx = kx.shape[0] // 2
@@ -558,23 +576,9 @@ def _psf_one(work, mix_q, dst, acc, ext, tmp, kz, kx, r0, c0):
     for i in range(tmp.shape[0]):
         r = (r0 - rz + i) % hp
         if inside:  # mix only the columns c0 - rx .. c0 + w + rx, straight into ext
-            for c in range(n_ext2):
-                ext[c] = 0
-            for s in range(n_s):
-                m = mix_q[s]
-                if m != 0:
-                    row = work[s, r]
-                    for c in range(n_ext2):
-                        ext[c] += m * row[a0 + c]
+            _mix_grid_row(ext, work, mix_q, r, a0)
         else:
-            for c in range(wp2):
-                acc[c] = 0
-            for s in range(n_s):
-                m = mix_q[s]
-                if m != 0:
-                    row = work[s, r]
-                    for c in range(wp2):
-                        acc[c] += m * row[c]
+            _mix_grid_row(acc, work, mix_q, r, 0)
             for c in range(n_ext2 // 2):  # the row's columns c0 - rx .. c0 + w + rx, wrapped
                 q = (c0 - rx + c) % wp
                 ext[2 * c] = acc[2 * q]
