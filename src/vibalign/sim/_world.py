@@ -739,12 +739,12 @@ class SimWorld:
             got = box["_max_swing"] = float(np.max(np.abs(sw))) if sw.size else 0.0
         return got
 
-    # the compiled slab set-up's outputs, in its argument order (keep and key: scratch)
+    # the compiled slab set-up's outputs, in its argument order (keep, key and src:
+    # scratch; pack: the splat's float32 rows, PACK_ROWS of them)
     _SETUP_FIELDS = (
         ("keep", np.bool_, ()), ("key", np.int64, ()), ("src", np.int64, ()),
-        ("qy", np.float32, ()),
-        ("qz", np.float32, ()), ("base", np.complex64, ()), ("cell", np.int64, ()),
-        ("pack", np.float32, "rows"),
+        ("qy", np.float32, ()), ("qz", np.float32, ()), ("base", np.complex64, ()),
+        ("cell", np.int64, ()), ("pack", np.float32, "rows"),
     )  # fmt: skip
 
     def _setup_workspace(self, n: int) -> dict[str, np.ndarray]:
@@ -783,9 +783,8 @@ class SimWorld:
         out = xp.zeros((k, hp, wp), np.complex64)
         if "b0" not in pts:  # the compiled set-up's points, for the GPU or exact splat
             pack = pts["pack"][:, : pts["cell"].size]
-            b = self._kernels.PACK_ROWS_OF
             for name in ("b0", "b1"):
-                i = b[name][0]
+                i = self._kernels.PACK_ROWS_OF[name][0]
                 pts[name] = (pack[i] + 1j * pack[i + 1]).astype(np.complex64)
         for n, a, b in pts["groups"]:
             sub = {name: xp.asarray(pts[name][..., a:b]) for name in _POINT_FIELDS}
