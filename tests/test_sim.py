@@ -630,15 +630,18 @@ def test_numba_threads_do_not_change_the_images(monkeypatch):
 
 def test_compiled_near_plane_cut_is_the_same_on_any_number_of_threads():
     """The compiled coarse cut of the slab's candidates: numpy's selection, in order, on
-    one thread or several (each step writes its points at its own place)."""
+    one thread or several (each step writes its points at its own place).  Every step
+    ends on a far point, where a store past the step's last place would land on the
+    next step's first one (a race that a first version had: it failed here 5 of 5)."""
     pytest.importorskip("numba")
     from vibalign.sim import _numba_kernels as k
 
     rng = np.random.default_rng(2)
-    pts = rng.normal(size=(300_001, 3)).astype(np.float32)
+    pts = rng.normal(size=(16 * k._NEAR_CHUNK + 5, 3)).astype(np.float32)
+    pts[k._NEAR_CHUNK - 1 :: k._NEAR_CHUNK, 1] = 50.0
     axis = np.array([0.1, 0.99, 0.05], np.float32)
     want = np.flatnonzero(np.abs(pts @ axis - np.float32(0.2)) <= np.float32(0.5))
-    for threads in (1, 2, 3):
+    for threads in (1, 2, 2, 3):
         out = np.full(len(pts), -1, np.int64)
         n = k.near_plane(threads, pts, axis, np.float32(0.2), np.float32(0.5), out)
         assert n == want.size
