@@ -343,3 +343,84 @@ def test_combined_step_looks_around_the_one_window_that_saw_the_shaft():
             dist = np.hypot((p[0] - seen[0]) / cfg.flank, (p[1] - seen[1]) / cfg.rotation_flank)
             assert cmd.note == "shaft anchor" and dist <= 1.5
     assert notes[:4] == ["design"] * 4  # the opening design is not changed
+
+
+def _bumpy_profiles(rng, bins, cy, cr, y, r, *, cv=0.18, share=0.75, ell_mm=0.2):
+    """Profiles whose bins carry the simulator's measured landscape: relative bumps of
+    ``cv``, a share ``share`` of them a smooth random function of the bin's elevation
+    ``u`` (correlation length ``ell_mm``, random Fourier features), the rest independent."""
+    m = 64
+    freq = rng.standard_normal((bins.size, m)) / ell_mm
+    phase = rng.uniform(0, 2 * np.pi, (bins.size, m))
+    floors, amps = rng.uniform(100, 300, bins.size), rng.uniform(800, 2000, bins.size)
+    out = []
+    for yi, ri in zip(y, r, strict=True):
+        u = (yi - cy) * np.cos(np.radians(cr)) + bins * np.sin(np.radians(ri - cr))
+        smooth = np.sqrt(2.0 / m) * np.cos(freq * u[:, None] + phase).sum(-1)
+        rel = np.sqrt(share) * smooth + np.sqrt(1 - share) * rng.standard_normal(bins.size)
+        e = (floors + amps * np.exp(-(u**2) / (2 * 1.4**2))) * (1 + cv * rel)
+        out.append(tuple(zip(bins.tolist(), e.tolist(), strict=True)))
+    return out
+
+
+def test_correlated_bins_give_an_interval_that_covers_the_centre_more_often():
+    """Windows clustered near the centre, as a converging run takes them, over bins
+    whose bumps are correlated in elevation: independent windows overstate what the
+    cluster tells (the interval misses the centre), the correlated covariance less so;
+    the estimate itself is the same."""
+    from vibalign.control._combined import fit_profile
+
+    rng = np.random.default_rng(5)
+    bins = np.arange(-15.0, 15.1, 1.5)
+    covered = {0.0: 0, 0.75: 0}
+    n = 40
+    for _ in range(n):
+        cy, cr = rng.uniform(-2, 2), rng.uniform(-6, 6)
+        y, r = cy + rng.normal(0, 0.4, 10), cr + rng.normal(0, 1.5, 10)
+        prof = _bumpy_profiles(rng, bins, cy, cr, y, r)
+        fits = {c: fit_profile(y, r, prof, width=1.4, profile_corr=c) for c in covered}
+        assert fits[0.75].center_deg == fits[0.0].center_deg
+        for c, f in fits.items():
+            covered[c] += abs(f.center_deg - cr) <= 1.96 * f.sd_deg
+    assert covered[0.75] >= covered[0.0] + 8
+    assert covered[0.75] >= 0.6 * n
+
+
+def test_correlated_bins_predict_that_a_repeated_pose_tells_little():
+    from vibalign.control._combined import fit_profile
+
+    rng = np.random.default_rng(8)
+    bins = np.arange(-15.0, 15.1, 1.5)
+    less = 0
+    n = 10
+    for _ in range(n):
+        cy, cr = rng.uniform(-2, 2), rng.uniform(-6, 6)
+        y, r = cy + rng.uniform(-2, 2, 8), cr + rng.uniform(-6, 6, 8)
+        prof = _bumpy_profiles(rng, bins, cy, cr, y, r)
+        gains = {}
+        for c in (0.0, 0.75):
+            f = fit_profile(y, r, prof, width=1.4, profile_corr=c)
+            vy, vr = f.variances_after(float(y[0]), float(r[0]))
+            assert 0 < vr <= f.sd_deg**2 * (1 + 1e-9) and 0 < vy <= f.sd_mm**2 * (1 + 1e-9)
+            gains[c] = 1.0 - vr / f.sd_deg**2
+        less += gains[0.75] < gains[0.0]
+    assert less >= 9
+
+
+def test_correlated_information_tends_to_the_independent_fits_covariance():
+    """With a vanishing share the Fisher information of the correlated bins (floors and
+    amplitudes profiled out per bin) gives the independent fit's covariance."""
+    from vibalign.control._combined import fit_profile
+
+    rng = np.random.default_rng(3)
+    bins = np.arange(-15.0, 15.1, 1.5)
+    close = 0
+    for _ in range(5):
+        cy, cr = rng.uniform(-2, 2), rng.uniform(-6, 6)
+        y, r = rng.uniform(-3, 3, 9), rng.uniform(-8, 8, 9)
+        prof = _profiles(rng, bins, cy, cr, y, r, 0.18)
+        a, b = (fit_profile(y, r, prof, width=1.4, profile_corr=c, rotation_prior_sd=10.0)
+                for c in (0.0, 1e-9))  # fmt: skip
+        assert b.center_mm == a.center_mm and b.center_deg == a.center_deg
+        close += abs(b.sd_mm / a.sd_mm - 1) < 0.05 and abs(b.sd_deg / a.sd_deg - 1) < 0.05
+    assert close >= 4

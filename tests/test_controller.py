@@ -370,3 +370,10 @@ def test_flank_reuse_trades_windows_for_the_flanks_lever_arm():
 def test_flank_reuse_is_a_fraction_below_one(bad):
     with pytest.raises(ConfigError, match="flank_reuse"):
         RestoreConfig(flank_reuse=bad)
+
+
+@pytest.mark.parametrize(("field", "bad"), [("profile_corr", -0.1), ("profile_corr", 1.0),
+                                            ("profile_corr_mm", 0.0)])  # fmt: skip
+def test_profile_correlation_settings_are_checked(field, bad):
+    with pytest.raises(ConfigError, match=field):
+        RestoreConfig(**{field: bad})

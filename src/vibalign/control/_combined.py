@@ -26,7 +26,11 @@ plane.
 Every window enters one weighted least-squares fit (:func:`fit_ridge`), weighted as in
 strategy "model" (``energy_sigma``: calibrated repeatability, landscape bumps, the
 window's split-half spread, the noise floor), with the same weak priors on the width and
-the floor fraction; its posterior covariance gives both centres with an interval.
+the floor fraction; its posterior covariance gives both centres with an interval.  The
+per-bin version (:func:`fit_profile`) takes a bin's residual as correlated between windows
+that put that part of the shaft at nearby distances from the needle plane
+(``RestoreConfig.profile_corr``): the slab then passes the same tissue, and a window
+beside those seen tells less than an independent one would.
 
 The decision
 ------------
@@ -556,6 +560,15 @@ class ProfileFit:
         Of (center_mm, center_deg, width), the bins' floors and amplitudes profiled out.
     profile_cv : float
         Relative standard deviation assumed for one bin's energy.
+    profile_corr, profile_corr_mm : float
+        The share of it correlated between windows at nearby elevations, and over how
+        many mm (0: independent windows); see :func:`fit_profile`.
+    inflation : float
+        The factor (reduced chi-square, at least 1) the covariance was inflated by.
+    data : tuple of (N,) ndarray, (N,) ndarray, (N, K) ndarray
+        The windows' poses and the bins' energies fitted (NaN: a bin not seen).
+    priors : tuple
+        The rotation prior's sd (or None) and the width prior's sd (0: width held).
     """
 
     center_mm: float
@@ -569,6 +582,11 @@ class ProfileFit:
     amplitudes: np.ndarray
     covariance: np.ndarray
     profile_cv: float
+    profile_corr: float = 0.0
+    profile_corr_mm: float = 0.2
+    inflation: float = 1.0
+    data: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    priors: tuple[float | None, float] = (None, 0.0)
 
     def _shape(self, p, y, r):
         cy, cr, w = p
@@ -578,8 +596,18 @@ class ProfileFit:
 
     def variances_after(self, y: float, r: float, sigma: float | None = None):
         """Predicted variances of the two centres after one more window at ``(y, r)``
-        (the bins' floors and amplitudes held at their estimates)."""
+        (the bins' floors and amplitudes held at their estimates; with correlated bins,
+        profiled out, and the new window's correlation with the windows seen included)."""
         p = np.array([self.center_mm, self.center_deg, self.width])
+        if self.profile_corr > 0 and self.data is not None:
+            ys, rs, table = self.data
+            info = _bins_information(
+                p, ys, rs, self.bins, table, self.floors, self.amplitudes,
+                cv=self.profile_cv, corr=self.profile_corr, corr_mm=self.profile_corr_mm,
+                priors=self.priors, extra=(float(y), float(r)),
+            )  # fmt: skip
+            cov = _inverse(info) * self.inflation
+            return float(cov[0, 0]), float(cov[1, 1])
         e = self.floors + self.amplitudes * self._shape(p, y, r)
         sig = np.maximum(self.profile_cv * e, 1e-12)
         steps = (1e-4, 1e-3, 1e-4)
@@ -607,6 +635,71 @@ def _bin_table(profiles, ys, rs):
     return np.asarray(ys, float)[keep], np.asarray(rs, float)[keep], np.array(bins), table
 
 
+def _bin_elevations(p, y, r, bins) -> np.ndarray:
+    """``(N, K)``: each bin's distance from the image plane, ``d + x sin(theta)``."""
+    cy, cr = float(p[0]), float(p[1])
+    th = np.radians(np.asarray(r, float)[:, None] - cr)
+    d = (np.asarray(y, float)[:, None] - cy) * math.cos(math.radians(cr))
+    return d + np.asarray(bins, float)[None, :] * np.sin(th)
+
+
+def _bin_covariance(u, s, corr: float, corr_mm: float) -> np.ndarray:
+    """One bin's ``(n, n)`` covariance over windows at elevations ``u`` with standard
+    deviations ``s``: a share ``corr`` of the variance correlated over ``corr_mm`` of
+    elevation (the same tissue under the slab), the rest independent."""
+    du = (u[:, None] - u[None, :]) / corr_mm
+    rho = corr * np.exp(-0.5 * du * du)
+    np.fill_diagonal(rho, 1.0)
+    return s[:, None] * s[None, :] * rho
+
+
+def _bins_information(p, y, r, bins, table, floors, amps, *, cv, corr, corr_mm, priors,
+                      extra=None) -> np.ndarray:  # fmt: skip
+    """Fisher information ``(3, 3)`` of (center_mm, center_deg, width) from the bins'
+    correlated energies, each bin's floor and amplitude profiled out; with ``extra`` a
+    ``(y, r)`` window added, predicted at the model and correlated with those seen."""
+    p = np.asarray(p, float)
+    y, r = np.asarray(y, float), np.asarray(r, float)
+    if extra is not None:
+        y, r = np.append(y, extra[0]), np.append(r, extra[1])
+    steps = (1e-4, 1e-3, 1e-4)
+
+    def shapes(q):
+        return np.exp(-(_bin_elevations(q, y, r, bins) ** 2) / (2 * q[2] * q[2]))
+
+    g = shapes(p)
+    dg = []
+    for k, h in enumerate(steps):
+        hi, lo = p.copy(), p.copy()
+        hi[k] += h
+        lo[k] -= h
+        dg.append((shapes(hi) - shapes(lo)) / (2 * h))
+    u = _bin_elevations(p, y, r, bins)
+    info = np.zeros((3, 3))
+    scale = max(float(np.nanmax(table)), 1e-300)
+    for k in range(bins.size):
+        rows = np.flatnonzero(np.isfinite(table[:, k]))
+        e = table[rows, k]
+        if extra is not None:
+            rows = np.append(rows, y.size - 1)
+            e = np.append(e, floors[k] + amps[k] * g[-1, k])
+        s = np.maximum(cv * np.abs(e), 1e-12 * scale)
+        cinv = _inverse(_bin_covariance(u[rows, k], s, corr, corr_mm))
+        jac = np.column_stack([amps[k] * d[rows, k] for d in dg] + [np.ones(rows.size), g[rows, k]])
+        full = jac.T @ cinv @ jac
+        tt, tb, bb = full[:3, :3], full[:3, 3:], full[3:, 3:]
+        info += tt - tb @ _inverse(bb) @ tb.T
+    rot_sd, w_sd = priors
+    if rot_sd is not None:
+        info[1, 1] += 1.0 / rot_sd**2
+    if w_sd > 0:
+        info[2, 2] += 1.0 / w_sd**2
+    else:
+        info[2, :] = info[:, 2] = 0.0
+        info[2, 2] = 1.0
+    return info
+
+
 def fit_profile(
     ys: Sequence[float],
     rs: Sequence[float],
@@ -615,6 +708,8 @@ def fit_profile(
     width: float,
     width_prior_cv: float = 0.3,
     profile_cv: float = 0.18,
+    profile_corr: float = 0.0,
+    profile_corr_mm: float = 0.2,
     reach_mm: float = 10.0,
     reach_deg: float = 20.0,
     rotation_prior_sd: float | None = None,
@@ -635,6 +730,13 @@ def fit_profile(
         pixels, the landscape's bumps; 0.18 measured in the simulator, the default of
         ``RestoreConfig.profile_cv``); the covariance is inflated by the reduced
         chi-square when the residuals say more.
+    profile_corr, profile_corr_mm : float
+        The share of that variance that a bin's energy shares with the bin's other
+        windows at a nearby elevation ``u = d + x sin(theta)`` (correlation
+        ``profile_corr * exp(-du^2 / (2 profile_corr_mm^2))``): the slab passes the same
+        tissue.  0 (default here): independent windows.  With a share,
+        the centres' covariance and a candidate window's predicted gain use that
+        covariance; the estimate is the independent fit's (``RestoreConfig.profile_corr``).
     reach_mm, reach_deg : float
         The centres are looked for within these distances of the start.
     rotation_prior_sd : float or None
@@ -722,16 +824,23 @@ def fit_profile(
         return None
     p = best.x
     flo, amp, res = project(shapes(p[0], p[1], p[2]))
-    jac = best.jac
-    info = jac.T @ jac
-    if w_sd <= 0:
-        info[2, 2] = 1.0
-    cov = _inverse(info)
     n_obs = int(mask.sum())
     dof = n_obs - (2 * bins.size + (3 if w_sd > 0 else 2)) + (1 if w_sd > 0 else 0)
     dof += 1 if rotation_prior_sd is not None else 0
+    priors = (rotation_prior_sd, w_sd)
+    if profile_corr > 0:
+        info = _bins_information(
+            p, y, r, bins, table, flo, amp, cv=profile_cv, corr=profile_corr,
+            corr_mm=profile_corr_mm, priors=priors,
+        )  # fmt: skip
+    else:
+        info = best.jac.T @ best.jac
+        if w_sd <= 0:
+            info[2, 2] = 1.0
+    cov = _inverse(info)
     chi2_red = float(np.sum(res * res) / dof) if dof > 0 else math.nan
-    cov = cov * (max(1.0, chi2_red) if math.isfinite(chi2_red) else 1.0)
+    inflation = max(1.0, chi2_red) if math.isfinite(chi2_red) else 1.0
+    cov = cov * inflation
     return ProfileFit(
         center_mm=float(p[0]),
         center_deg=float(p[1]),
@@ -744,6 +853,11 @@ def fit_profile(
         amplitudes=np.asarray(amp, float),
         covariance=cov,
         profile_cv=profile_cv,
+        profile_corr=profile_corr,
+        profile_corr_mm=profile_corr_mm,
+        inflation=inflation,
+        data=(y, r, table),
+        priors=priors,
     )
 
 
@@ -893,6 +1007,8 @@ def combined_fit(state: CombinedState) -> RidgeFit | ProfileFit | None:
             width=float(cfg.width),
             width_prior_cv=cfg.width_prior_cv,
             profile_cv=cfg.profile_cv,
+            profile_corr=cfg.profile_corr,
+            profile_corr_mm=cfg.profile_corr_mm,
             reach_mm=cfg.limits.max_travel_mm,
             reach_deg=cfg.limits.max_travel_deg,
             rotation_prior_sd=cfg.rotation_prior_sd,

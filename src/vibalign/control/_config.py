@@ -295,6 +295,18 @@ class RestoreConfig(Settings):
         simulated tuning draws (17-19 %, spatial: it hardly changes from window to
         window at one pose, and it is nearly independent from bin to bin); it also sets
         how much a candidate window is predicted to narrow the intervals.
+    profile_corr, profile_corr_mm : float
+        Axis "both": the share of ``profile_cv``'s variance that one bin's windows
+        share when the image plane crosses that part of the shaft at nearby elevations
+        ``u`` (distance from the needle plane), with correlation
+        ``profile_corr * exp(-du^2 / (2 profile_corr_mm^2))``: the slab then passes the
+        same tissue, so a window there adds little.  It enters the centres' covariance
+        and each candidate window's predicted gain (not the estimate), so the run
+        neither stops on a cluster of windows nor takes one more beside them.  Measured
+        in the simulator: 0.75 at equal elevation, halving by 0.25 mm (``profile_corr_mm``
+        0.2, the measured length); the closed loop is best at a share of 0.2-0.3 on the
+        tuning draws (the covariance is also inflated by the reduced chi-square), and
+        0.3 is the default.  0 treats every window as independent (before 2026-12-22).
     combined_model : {"profile", "ridge"}
         Axis "both": the model fitted to the windows: ``"profile"`` (the heatmap's energy
         along the shaft, per lateral bin) or ``"ridge"`` (E_avg only, with the shaft's
@@ -364,6 +376,8 @@ class RestoreConfig(Settings):
     region_mm: _Positive = 2.0
     prefer_line: bool = True
     profile_cv: _Positive = 0.18
+    profile_corr: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.3
+    profile_corr_mm: _Positive = 0.2
     combined_model: Literal["profile", "ridge"] = "profile"
     limits: Annotated[SafetyLimits, Field(strict=False)] = Field(default_factory=SafetyLimits)
 
