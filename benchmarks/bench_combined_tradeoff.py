@@ -41,6 +41,8 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=10)
     ap.add_argument("--seed", type=int, default=404)
     ap.add_argument("--preset", default="default")
+    ap.add_argument("--metric", default="paper", help="every window's metric (calibrations too)")
+    ap.add_argument("--region", default=None, choices=[None, "shaft"], help="where E is averaged")
     ap.add_argument(
         "--variants",
         nargs="+",
@@ -56,7 +58,8 @@ def main() -> None:
         name, _, settings = v.partition("=")
         variants[name.strip()] = json.loads(settings or "{}")
     t0 = time.perf_counter()
-    configs = {k: v["config"] for k, v in combined_configs(preset=a.preset).items()}
+    configs = {k: v["config"] for k, v in combined_configs(
+        preset=a.preset, metric=a.metric, region=a.region).items()}  # fmt: skip
     specs = combined_specs(a.trials, seed=a.seed, preset=a.preset)
     jobs = []
     for name, settings in variants.items():
@@ -78,11 +81,15 @@ def main() -> None:
             if sel:
                 summary[lab][name] = _combined_stats(sel)
     result = {"summary": summary, "variants": variants, "seed": a.seed, "preset": a.preset,
-              "simulated": True, "rows": rows, "wall_s": time.perf_counter() - t0}  # fmt: skip
+              "metric": a.metric, "region": a.region, "simulated": True, "rows": rows,
+              "wall_s": time.perf_counter() - t0}  # fmt: skip
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(json_safe(result), indent=1), encoding="utf-8")
-    print(f"axis both at several operating points (SIMULATION, preset {a.preset}, seed {a.seed})")
+    print(
+        f"axis both at several operating points (SIMULATION, preset {a.preset}, seed {a.seed}, "
+        f"metric {a.metric}, region {a.region})"
+    )
     print(f"{'method':<12} {'mm mean/worst':>14} {'deg mean/worst':>15} positions  ratio")
     seq = summary.get("sequential")
     for lab in labels:
