@@ -9,7 +9,7 @@ and report it on others.  Writes ``benchmarks/results/heartbeat_lockin.json`` an
 a table.
 
     python benchmarks/heartbeat_lockin.py [--seeds 3 4 5 6 7 8] [--windows 4] [--offset-mm 0]
-        [--amplitude-mm 0.2] [--hz 1.2] [--direction-deg 90] [--rows 96]
+        [--amplitude-mm 0.2] [--hz 1.2] [--direction-deg 90] [--rows 96] [--frames 60]
 """
 
 from __future__ import annotations
@@ -26,11 +26,11 @@ from vibalign.sim import SimWorld
 MOTIONS = (None, "displacement")
 
 
-def mean_energies(seed: int, windows: int, **overrides) -> dict[str, float]:
+def mean_energies(seed: int, windows: int, frames: int = 60, **overrides) -> dict[str, float]:
     world = SimWorld.create(seed=seed, preset="small", **overrides)
     out: dict[str, list[float]] = {str(m): [] for m in MOTIONS}
     for _ in range(windows):
-        batch = world.source.acquire(60)
+        batch = world.source.acquire(frames)
         ref = world.vibrator.readback(batch.timestamps[0] - 0.1)
         for motion in MOTIONS:
             est = vibration_energy(
@@ -45,6 +45,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[3, 4, 5, 6, 7, 8])
     ap.add_argument("--windows", type=int, default=4)
+    ap.add_argument("--frames", type=int, default=60, help="frames per window (30 Hz)")
     ap.add_argument("--offset-mm", type=float, default=0.0)
     ap.add_argument("--amplitude-mm", type=float, default=0.2, help="heartbeat amplitude")
     ap.add_argument("--hz", type=float, default=1.2, help="heartbeat frequency")
@@ -63,10 +64,11 @@ def main() -> None:
         pose = {"offset_mm": args.offset_mm}
         if args.rows is not None:
             pose["shape"] = (args.rows, 96)
-        still = mean_energies(seed, args.windows, **pose)
+        still = mean_energies(seed, args.windows, args.frames, **pose)
         beat = mean_energies(
             seed,
             args.windows,
+            args.frames,
             heartbeat_amplitude_mm=args.amplitude_mm,
             heartbeat_hz=args.hz,
             heartbeat_direction_deg=args.direction_deg,
