@@ -589,10 +589,8 @@ class ProfileFit:
     priors: tuple[float | None, float] = (None, 0.0)
 
     def _shape(self, p, y, r):
-        cy, cr, w = p
-        th = math.radians(r - cr)
-        d = (y - cy) * math.cos(math.radians(cr))
-        return np.exp(-((d + self.bins * math.sin(th)) ** 2) / (2 * w * w))
+        u = _bin_elevations(p, [y], [r], self.bins)[0]
+        return np.exp(-(u**2) / (2 * p[2] * p[2]))
 
     def variances_after(self, y: float, r: float, sigma: float | None = None):
         """Predicted variances of the two centres after one more window at ``(y, r)``
