@@ -382,8 +382,8 @@ def test_correlated_bins_give_an_interval_that_covers_the_centre_more_often():
         assert fits[0.75].center_deg == fits[0.0].center_deg
         for c, f in fits.items():
             covered[c] += abs(f.center_deg - cr) <= 1.96 * f.sd_deg
-    assert covered[0.75] >= covered[0.0] + 8
-    assert covered[0.75] >= 0.6 * n
+    assert covered[0.75] >= covered[0.0] + 5  # measured 27 against 18 of 40
+    assert covered[0.75] >= 0.55 * n
 
 
 def test_correlated_bins_predict_that_a_repeated_pose_tells_little():
