@@ -73,6 +73,15 @@ _Roi = Annotated[
 ]
 
 
+#: How :meth:`RestoreConfig.to_dict` writes a ``None`` that is not the field's default.
+NONE_TEXT = "none"
+
+
+def _default_not_none(name: str) -> bool:
+    field = RestoreConfig.model_fields.get(name)
+    return field is not None and not field.is_required() and field.get_default() is not None
+
+
 class RestoreConfig(Settings):
     """Everything a restoration needs to know, validated and immutable.
 
@@ -239,6 +248,14 @@ class RestoreConfig(Settings):
     rotation_flank : float
         Axis "both": distance (deg) of the rotation probes from the estimate (``flank``
         is the translation's, mm).
+    narrow_far : float or None
+        Axis "both": the narrowing candidates also lie this many flanks from the
+        estimate (``narrow_far * flank`` in translation, ``narrow_far * rotation_flank``
+        turned about the shaft's middle and either end), besides those one flank away;
+        the design takes them where they narrow the intervals more per window.  A bin's
+        residual is shared by windows at nearby elevations (``profile_corr``), so a
+        window farther out can tell more than one beside those seen.  2: measured on the
+        tuning draws and fresh ones (docs/results.md).  ``None``: one flank only.
     min_step_deg : float
         Axis "both": a rotation smaller than this (deg) is not worth a move (``min_step``
         is the translation's, mm).
@@ -366,6 +383,7 @@ class RestoreConfig(Settings):
     max_positions: Annotated[int, Field(ge=4)] = 9
     rotation_probe_step: _Positive = 5.0
     rotation_flank: _Positive = 5.0
+    narrow_far: Annotated[float, Field(gt=1.0, allow_inf_nan=False)] | None = 2.0
     min_step_deg: _Positive = 0.2
     rotation_tolerance: _Positive = 0.8
     combined_positions: Annotated[int, Field(ge=7)] = 14
@@ -393,7 +411,10 @@ class RestoreConfig(Settings):
                 f"axis: expected 'translation', 'rotation' or 'both', got {data.get('axis')!r}"
             ) from None
         defaults = _AXIS_DEFAULTS[axis]
-        return {**data, **{k: v for k, v in defaults.items() if data.get(k) is None}}
+        data = {**data, **{k: v for k, v in defaults.items() if data.get(k) is None}}
+        # a None written by to_dict for a field whose default is not None
+        return {k: None if v == NONE_TEXT and _default_not_none(k) else v
+                for k, v in data.items()}  # fmt: skip
 
     @field_validator("band", "noise_band")
     @classmethod
@@ -444,8 +465,24 @@ class RestoreConfig(Settings):
 
     # -- conversions -----------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        """Plain data (str, float, int, bool, lists, dicts); ``None`` fields are left out."""
-        return self.model_dump(mode="json", exclude_none=True)
+        """Plain data (str, float, int, bool, lists, dicts); ``None`` fields are left out,
+        except where ``None`` is not the field's default (e.g. ``rotation_prior_sd=None``,
+        no prior): those are written as the text :data:`NONE_TEXT`, which TOML can hold
+        and :meth:`from_dict` reads back as ``None``."""
+        out = self.model_dump(mode="json", exclude_none=True)
+        for name in type(self).model_fields:
+            if getattr(self, name) is None and _default_not_none(name):
+                out[name] = NONE_TEXT
+        return out
+
+    def to_json(self) -> str:
+        """JSON text readable by :meth:`from_json`: :meth:`to_dict`, with JSON's null for
+        a ``None`` that is not the field's default."""
+        import json
+
+        out = {k: None if v == NONE_TEXT and _default_not_none(k) else v
+               for k, v in self.to_dict().items()}  # fmt: skip
+        return json.dumps(out, indent=2)
 
     @classmethod
     def from_toml(cls, path: str | Path) -> RestoreConfig:
