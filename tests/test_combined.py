@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from vibalign import InputError
+from vibalign import ConfigError, InputError
 from vibalign.control import RestoreConfig, replay_session, restore
 from vibalign.control._combined import (
     CombinedObservation,
@@ -345,22 +345,30 @@ def test_combined_step_looks_around_the_one_window_that_saw_the_shaft():
     assert notes[:4] == ["design"] * 4  # the opening design is not changed
 
 
-def _bumpy_profiles(rng, bins, cy, cr, y, r, *, cv=0.18, share=0.75, ell_mm=0.2):
-    """Profiles whose bins carry the simulator's measured landscape: relative bumps of
-    ``cv``, a share ``share`` of them a smooth random function of the bin's elevation
-    ``u`` (correlation length ``ell_mm``, random Fourier features), the rest independent."""
+def _bumpy_landscape(rng, bins, cy, cr, *, cv=0.18, share=0.75, ell_mm=0.2):
+    """A shaft-profile landscape with the simulator's measured bumps: relative bumps of
+    ``cv``, a share ``share`` of them a smooth random function of each bin's elevation
+    ``u`` (correlation length ``ell_mm``, random Fourier features), fixed for the
+    landscape, the rest new in every window.  Returns ``profile(y, r)``."""
     m = 64
     freq = rng.standard_normal((bins.size, m)) / ell_mm
     phase = rng.uniform(0, 2 * np.pi, (bins.size, m))
     floors, amps = rng.uniform(100, 300, bins.size), rng.uniform(800, 2000, bins.size)
-    out = []
-    for yi, ri in zip(y, r, strict=True):
-        u = (yi - cy) * np.cos(np.radians(cr)) + bins * np.sin(np.radians(ri - cr))
+
+    def profile(y, r):
+        u = (y - cy) * np.cos(np.radians(cr)) + bins * np.sin(np.radians(r - cr))
         smooth = np.sqrt(2.0 / m) * np.cos(freq * u[:, None] + phase).sum(-1)
         rel = np.sqrt(share) * smooth + np.sqrt(1 - share) * rng.standard_normal(bins.size)
         e = (floors + amps * np.exp(-(u**2) / (2 * 1.4**2))) * (1 + cv * rel)
-        out.append(tuple(zip(bins.tolist(), e.tolist(), strict=True)))
-    return out
+        return tuple(zip(bins.tolist(), e.tolist(), strict=True))
+
+    return profile
+
+
+def _bumpy_profiles(rng, bins, cy, cr, y, r, **kw):
+    """The profiles of :func:`_bumpy_landscape` at the poses ``(y, r)``."""
+    profile = _bumpy_landscape(rng, bins, cy, cr, **kw)
+    return [profile(yi, ri) for yi, ri in zip(y, r, strict=True)]
 
 
 def test_correlated_bins_give_an_interval_that_covers_the_centre_more_often():
@@ -424,3 +432,55 @@ def test_correlated_information_tends_to_the_independent_fits_covariance():
         assert b.center_mm == a.center_mm and b.center_deg == a.center_deg
         close += abs(b.sd_mm / a.sd_mm - 1) < 0.05 and abs(b.sd_deg / a.sd_deg - 1) < 0.05
     assert close >= 4
+
+
+def test_narrowing_candidates_reach_out_by_narrow_far():
+    from vibalign.control._combined import narrow_offsets
+
+    base = RestoreConfig(axis="both", width=1.4, pixel_mm=0.16)
+    for shaft in (None, (-18.0, 4.0)):
+        near = narrow_offsets(base.replace(narrow_far=None), shaft)
+        far = narrow_offsets(base.replace(narrow_far=2.0), shaft)
+        assert max(abs(r) for _, r in near) == pytest.approx(base.rotation_flank)
+        assert max(abs(y) for y, r in near if r == 0) == pytest.approx(base.flank)
+        assert max(abs(r) for _, r in far) == pytest.approx(2 * base.rotation_flank)
+        assert max(abs(y) for y, r in far if r == 0) == pytest.approx(2 * base.flank)
+        assert set(near) <= set(far) and len(far) == len(near) + 4 + (4 if shaft else 0)
+    # a turn about the shaft's middle keeps the crossing in place: d = -x_mid sin(theta)
+    (y, r), mid = narrow_offsets(base, (-18.0, 4.0))[3], -7.0
+    assert y == pytest.approx(-mid * math.sin(math.radians(r)))
+
+
+def test_combined_step_with_far_candidates_on_bumpy_profile_landscapes():
+    """Closed loop of the pure step on drawn profile landscapes whose bumps are
+    correlated in elevation: every move within the step limits, and the runs end near
+    the centre."""
+    bins = np.arange(-18.0, 4.1, 1.5)
+    shaft = (float(bins[0]), float(bins[-1]))
+    rng = np.random.default_rng(17)
+    cfg = RestoreConfig(axis="both", width=1.4, floor_fraction=0.15, pixel_mm=0.16)
+    assert cfg.narrow_far == 2.0 and cfg.profile_corr > 0  # the defaults under test
+    good, n = 0, 8
+    for _ in range(n):
+        cy, cr = rng.uniform(-2.5, 2.5), rng.uniform(-10, 10)
+        profile = _bumpy_landscape(rng, bins, cy, cr)
+        state, p = initial_combined_state(cfg), (0.0, 0.0)
+        for _ in range(cfg.combined_positions + 2):
+            prof = profile(*p)
+            e = float(np.mean([v for _, v in prof]))
+            obs = CombinedObservation(e, p[0], p[1], noise_floor=2.0, shaft_mm=shaft,
+                                      profile=prof)  # fmt: skip
+            state, cmd = combined_step(state, obs)
+            assert abs(cmd.move_mm) <= cfg.limits.max_step_mm + 1e-9
+            assert abs(cmd.move_deg) <= cfg.limits.max_step_deg + 1e-9
+            p = (p[0] + cmd.move_mm, p[1] + cmd.move_deg)
+            if cmd.done:
+                break
+        assert cmd.done and state.iteration <= cfg.combined_positions
+        good += abs(p[0] - cy) < 0.3 and abs(p[1] - cr) < 1.5
+    assert good >= n - 2
+
+
+def test_narrow_far_is_beyond_one_flank():
+    with pytest.raises(ConfigError, match="narrow_far"):
+        RestoreConfig(axis="both", narrow_far=1.0)

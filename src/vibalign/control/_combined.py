@@ -943,6 +943,36 @@ def _about_shaft(shaft, deg: float) -> tuple[float, float]:
     return -mid * math.sin(math.radians(deg)), deg
 
 
+def _about_ends(shaft, degs) -> list[tuple[float, float]]:
+    """Turns by each of ``degs`` about either end of the shaft, as (mm, deg) moves."""
+    if shaft is None:
+        return []
+    return [(-end * math.sin(math.radians(v)), v) for end in shaft for v in degs]
+
+
+def narrow_offsets(cfg: RestoreConfig, shaft, *, far: bool = True) -> list[tuple[float, float]]:
+    """The narrowing candidates, as (mm, deg) offsets from the estimate: the estimate
+    itself, ``+-flank`` in translation, ``+-rotation_flank`` turned about the shaft's
+    middle and either end, the same ``narrow_far`` times farther out (with ``far`` and
+    ``narrow_far`` not None), and the four diagonals."""
+    ft, fr = cfg.flank, cfg.rotation_flank
+    offsets = [(0.0, 0.0), (ft, 0.0), (-ft, 0.0)]
+    offsets += [_about_shaft(shaft, v) for v in (fr, -fr)]
+    # rotations about the shaft's ends: the longest lever arm, the steepest fall
+    offsets += _about_ends(shaft, (fr, -fr))
+    if far and cfg.narrow_far is not None:  # farther out: elevations not seen yet
+        far_y, far_r = cfg.narrow_far * ft, cfg.narrow_far * fr
+        offsets += [(far_y, 0.0), (-far_y, 0.0)]
+        offsets += [_about_shaft(shaft, v) for v in (far_r, -far_r)]
+        offsets += _about_ends(shaft, (far_r, -far_r))
+    k = 1.0 / math.sqrt(2.0)
+    for sy in (1, -1):
+        for sr in (1, -1):
+            ay, ar = _about_shaft(shaft, sr * k * fr)
+            offsets.append((sy * k * ft + ay, ar))
+    return offsets
+
+
 def _design(cfg: RestoreConfig, shaft) -> tuple[tuple[float, float], ...]:
     """The opening windows, relative to the start: translations of ``+-probe_step`` and
     rotations of ``+-rotation_probe_step`` about the middle of the shaft."""
@@ -1195,22 +1225,13 @@ def combined_step(
         new = dataclasses.replace(st, phase="approach")
         return new, CombinedCommand(*_towards(cfg, p, c), note="approach")
     # near the estimate: the window that narrows both intervals most per window it costs
-    k = 1.0 / math.sqrt(2.0)
-    offsets = [(0.0, 0.0), (ft, 0.0), (-ft, 0.0)]
-    offsets += [_about_shaft(st.shaft, v) for v in (fr, -fr)]
-    # rotations about the shaft's ends: the longest lever arm, the steepest fall
-    if st.shaft is not None:
-        for end in st.shaft:
-            offsets += [(-end * math.sin(math.radians(v)), v) for v in (fr, -fr)]
-    for sy in (1, -1):
-        for sr in (1, -1):
-            ay, ar = _about_shaft(st.shaft, sr * k * fr)
-            offsets.append((sy * k * ft + ay, ar))
     sig_rel = math.hypot(cfg.repeat_cv, cfg.landscape_cv)
     tol = (cfg.peak_tolerance / z) ** 2, (cfg.rotation_tolerance / z) ** 2
     now = fit.sd_mm**2 / tol[0] + fit.sd_deg**2 / tol[1]
     choice, score = None, -math.inf
-    for dy, dr in offsets:
+    # the far candidates answer the profile model's correlated bins; the E_avg fallback's
+    # windows are independent (far candidates with independent windows measured worse)
+    for dy, dr in narrow_offsets(cfg, st.shaft, far=isinstance(fit, ProfileFit)):
         x = _inside_travel(cfg, (c[0] + dy, c[1] + dr))
         if any(dist(x, (v[0], v[1])) < REPEAT_RADIUS for v in h):
             continue  # a pose seen: its landscape bumps do not average out by repeating
