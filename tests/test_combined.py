@@ -437,7 +437,8 @@ def test_correlated_information_tends_to_the_independent_fits_covariance():
 def test_narrowing_candidates_reach_out_by_narrow_far():
     from vibalign.control._combined import narrow_offsets
 
-    base = RestoreConfig(axis="both", width=1.4, pixel_mm=0.16)
+    base = RestoreConfig(axis="both", width=1.4, pixel_mm=0.16, narrow_far=2.0)
+    assert RestoreConfig(axis="both").narrow_far is None  # an option, not the default
     for shaft in (None, (-18.0, 4.0)):
         near = narrow_offsets(base.replace(narrow_far=None), shaft)
         far = narrow_offsets(base.replace(narrow_far=2.0), shaft)
@@ -458,8 +459,9 @@ def test_combined_step_with_far_candidates_on_bumpy_profile_landscapes():
     bins = np.arange(-18.0, 4.1, 1.5)
     shaft = (float(bins[0]), float(bins[-1]))
     rng = np.random.default_rng(17)
-    cfg = RestoreConfig(axis="both", width=1.4, floor_fraction=0.15, pixel_mm=0.16)
-    assert cfg.narrow_far == 2.0 and cfg.profile_corr > 0  # the defaults under test
+    cfg = RestoreConfig(axis="both", width=1.4, floor_fraction=0.15, pixel_mm=0.16,
+                        narrow_far=2.0)  # fmt: skip
+    assert cfg.profile_corr > 0  # the default under test
     good, n = 0, 8
     for _ in range(n):
         cy, cr = rng.uniform(-2.5, 2.5), rng.uniform(-10, 10)

@@ -149,14 +149,14 @@ def test_motion_combinations_one_line(kwargs, start):
 
 
 def test_a_none_that_is_not_the_default_survives_dict_toml_and_json(tmp_path):
-    """TOML has no null: ``rotation_prior_sd=None`` (no prior) and ``narrow_far=None``
-    (no far candidates) used to be dropped by ``to_dict`` and come back as their
-    defaults, in saved configurations, session records and benchmark workers alike."""
-    cfg = RestoreConfig(axis="both", width=1.4, rotation_prior_sd=None, narrow_far=None)
-    assert cfg.rotation_prior_sd is None and cfg.narrow_far is None
+    """TOML has no null: ``rotation_prior_sd=None`` (no prior) used to be dropped by
+    ``to_dict`` and come back as its default (10 deg), in saved configurations, session
+    records and benchmark workers alike."""
+    cfg = RestoreConfig(axis="both", width=1.4, rotation_prior_sd=None, narrow_far=2.0)
+    assert cfg.rotation_prior_sd is None
     assert RestoreConfig.from_dict(cfg.to_dict()) == cfg
     assert RestoreConfig.from_toml(cfg.to_toml(tmp_path / "c.toml")) == cfg
     assert RestoreConfig.from_json(cfg.to_json()) == cfg
     plain = RestoreConfig(axis="both", width=1.4)
-    assert RestoreConfig.from_dict(plain.to_dict()) == plain and plain.narrow_far == 2.0
-    assert "e_max" not in plain.to_dict()  # a None default is still left out
+    assert RestoreConfig.from_dict(plain.to_dict()) == plain and plain.rotation_prior_sd == 10
+    assert "e_max" not in plain.to_dict() and "narrow_far" not in plain.to_dict()  # None defaults

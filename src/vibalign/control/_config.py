@@ -254,8 +254,11 @@ class RestoreConfig(Settings):
         turned about the shaft's middle and either end), besides those one flank away;
         the design takes them where they narrow the intervals more per window.  A bin's
         residual is shared by windows at nearby elevations (``profile_corr``), so a
-        window farther out can tell more than one beside those seen.  2: measured on the
-        tuning draws and fresh ones (docs/results.md).  ``None``: one flank only.
+        window farther out can tell more than one beside those seen.  Offered only once
+        the profile model is fitted.  ``None`` (default): one flank only.  2 measured
+        better on 100 fresh runs of the simulator's clean default preset, but worse under
+        its realistic preset's tissue motion and noise (50 runs), so it is an option
+        for clean conditions, not the default (docs/results.md).
     min_step_deg : float
         Axis "both": a rotation smaller than this (deg) is not worth a move (``min_step``
         is the translation's, mm).
@@ -383,7 +386,7 @@ class RestoreConfig(Settings):
     max_positions: Annotated[int, Field(ge=4)] = 9
     rotation_probe_step: _Positive = 5.0
     rotation_flank: _Positive = 5.0
-    narrow_far: Annotated[float, Field(gt=1.0, allow_inf_nan=False)] | None = 2.0
+    narrow_far: Annotated[float, Field(gt=1.0, allow_inf_nan=False)] | None = None
     min_step_deg: _Positive = 0.2
     rotation_tolerance: _Positive = 0.8
     combined_positions: Annotated[int, Field(ge=7)] = 14
@@ -466,8 +469,8 @@ class RestoreConfig(Settings):
     # -- conversions -----------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         """Plain data (str, float, int, bool, lists, dicts); ``None`` fields are left out,
-        except where ``None`` is not the field's default (e.g. ``rotation_prior_sd=None``,
-        no prior): those are written as the text :data:`NONE_TEXT`, which TOML can hold
+        except where ``None`` is not the field's default (``rotation_prior_sd=None``: no
+        prior): those are written as the text :data:`NONE_TEXT`, which TOML can hold
         and :meth:`from_dict` reads back as ``None``."""
         out = self.model_dump(mode="json", exclude_none=True)
         for name in type(self).model_fields:
