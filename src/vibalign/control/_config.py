@@ -416,7 +416,7 @@ class RestoreConfig(Settings):
         defaults = _AXIS_DEFAULTS[axis]
         data = {**data, **{k: v for k, v in defaults.items() if data.get(k) is None}}
         # a None written by to_dict for a field whose default is not None
-        return {k: None if v == NONE_TEXT and _default_not_none(k) else v
+        return {k: None if isinstance(v, str) and v == NONE_TEXT and _default_not_none(k) else v
                 for k, v in data.items()}  # fmt: skip
 
     @field_validator("band", "noise_band")
