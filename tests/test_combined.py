@@ -69,6 +69,21 @@ def test_fit_ridge_needs_four_poses():
         fit_ridge([0, 1], [0], [1, 2], [1, 1], shaft=SHAFT, width=1.4)
 
 
+def _run_combined_step(cfg, window):
+    """The pure step in a loop until done, ``window(pose) -> CombinedObservation``:
+    every move within the step limits, the run within the budget; the final pose."""
+    state, p, cmd = initial_combined_state(cfg), (0.0, 0.0), None
+    for _ in range(cfg.combined_positions + 2):
+        state, cmd = combined_step(state, window(p))
+        assert abs(cmd.move_mm) <= cfg.limits.max_step_mm + 1e-9
+        assert abs(cmd.move_deg) <= cfg.limits.max_step_deg + 1e-9
+        p = (p[0] + cmd.move_mm, p[1] + cmd.move_deg)
+        if cmd.done:
+            break
+    assert cmd.done and state.iteration <= cfg.combined_positions
+    return p
+
+
 def test_combined_step_converges_on_a_model_landscape_within_the_budget():
     """The pure decision on drawn model landscapes (no images): rate within tolerance."""
     rng = np.random.default_rng(5)
@@ -76,17 +91,12 @@ def test_combined_step_converges_on_a_model_landscape_within_the_budget():
     good = 0
     for _ in range(8):
         cy, cr = rng.uniform(-3, 3), rng.uniform(-12.5, 12.5)
-        state, p, cmd = initial_combined_state(cfg), (0.0, 0.0), None
-        for _ in range(cfg.combined_positions + 2):
+
+        def window(p, cy=cy, cr=cr):
             e = float(_model(p[0], p[1], cy, cr)) * (1 + 0.01 * rng.standard_normal())
-            obs = CombinedObservation(e, p[0], p[1], noise_floor=2.0, shaft_mm=SHAFT)
-            state, cmd = combined_step(state, obs)
-            assert abs(cmd.move_mm) <= cfg.limits.max_step_mm + 1e-9
-            assert abs(cmd.move_deg) <= cfg.limits.max_step_deg + 1e-9
-            p = (p[0] + cmd.move_mm, p[1] + cmd.move_deg)
-            if cmd.done:
-                break
-        assert cmd.done and state.iteration <= cfg.combined_positions
+            return CombinedObservation(e, p[0], p[1], noise_floor=2.0, shaft_mm=SHAFT)
+
+        p = _run_combined_step(cfg, window)
         good += abs(p[0] - cy) < 0.2 and abs(p[1] - cr) < 0.6
     assert good >= 7
 
@@ -466,19 +476,14 @@ def test_combined_step_with_far_candidates_on_bumpy_profile_landscapes():
     for _ in range(n):
         cy, cr = rng.uniform(-2.5, 2.5), rng.uniform(-10, 10)
         profile = _bumpy_landscape(rng, bins, cy, cr)
-        state, p = initial_combined_state(cfg), (0.0, 0.0)
-        for _ in range(cfg.combined_positions + 2):
+
+        def window(p, profile=profile):
             prof = profile(*p)
             e = float(np.mean([v for _, v in prof]))
-            obs = CombinedObservation(e, p[0], p[1], noise_floor=2.0, shaft_mm=shaft,
-                                      profile=prof)  # fmt: skip
-            state, cmd = combined_step(state, obs)
-            assert abs(cmd.move_mm) <= cfg.limits.max_step_mm + 1e-9
-            assert abs(cmd.move_deg) <= cfg.limits.max_step_deg + 1e-9
-            p = (p[0] + cmd.move_mm, p[1] + cmd.move_deg)
-            if cmd.done:
-                break
-        assert cmd.done and state.iteration <= cfg.combined_positions
+            return CombinedObservation(e, p[0], p[1], noise_floor=2.0, shaft_mm=shaft,
+                                       profile=prof)  # fmt: skip
+
+        p = _run_combined_step(cfg, window)
         good += abs(p[0] - cy) < 0.3 and abs(p[1] - cr) < 1.5
     assert good >= n - 2
 
