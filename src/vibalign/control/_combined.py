@@ -588,10 +588,6 @@ class ProfileFit:
     data: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
     priors: tuple[float | None, float] = (None, 0.0)
 
-    def _shape(self, p, y, r):
-        u = _bin_elevations(p, [y], [r], self.bins)[0]
-        return np.exp(-(u**2) / (2 * p[2] * p[2]))
-
     def variances_after(self, y: float, r: float, sigma: float | None = None):
         """Predicted variances of the two centres after one more window at ``(y, r)``
         (the bins' floors and amplitudes held at their estimates; with correlated bins,
@@ -606,16 +602,9 @@ class ProfileFit:
             )  # fmt: skip
             cov = _inverse(info) * self.inflation
             return float(cov[0, 0]), float(cov[1, 1])
-        e = self.floors + self.amplitudes * self._shape(p, y, r)
-        sig = np.maximum(self.profile_cv * e, 1e-12)
-        steps = (1e-4, 1e-3, 1e-4)
-        jac = []
-        for k, h in enumerate(steps):
-            hi, lo = p.copy(), p.copy()
-            hi[k] += h
-            lo[k] -= h
-            jac.append(self.amplitudes * (self._shape(hi, y, r) - self._shape(lo, y, r)) / (2 * h))
-        j = np.column_stack(jac) / sig[:, None]
+        g, dg = _bin_shapes(p, [y], [r], self.bins)
+        sig = np.maximum(self.profile_cv * (self.floors + self.amplitudes * g[0]), 1e-12)
+        j = np.column_stack([self.amplitudes * d[0] for d in dg]) / sig[:, None]
         cov = _inverse(_inverse(self.covariance) + j.T @ j)
         return float(cov[0, 0]), float(cov[1, 1])
 
@@ -641,6 +630,23 @@ def _bin_elevations(p, y, r, bins) -> np.ndarray:
     return d + np.asarray(bins, float)[None, :] * np.sin(th)
 
 
+def _bin_shapes(p, y, r, bins):
+    """The model's attenuation ``(N, K)`` at (center_mm, center_deg, width) ``p`` and its
+    derivatives by each of the three, by central differences."""
+    p = np.asarray(p, float)
+
+    def shapes(q):
+        return np.exp(-(_bin_elevations(q, y, r, bins) ** 2) / (2 * q[2] * q[2]))
+
+    dg = []
+    for k, h in enumerate((1e-4, 1e-3, 1e-4)):
+        hi, lo = p.copy(), p.copy()
+        hi[k] += h
+        lo[k] -= h
+        dg.append((shapes(hi) - shapes(lo)) / (2 * h))
+    return shapes(p), dg
+
+
 def _bin_covariance(u, s, corr: float, corr_mm: float) -> np.ndarray:
     """One bin's ``(n, n)`` covariance over windows at elevations ``u`` with standard
     deviations ``s``: a share ``corr`` of the variance correlated over ``corr_mm`` of
@@ -660,18 +666,7 @@ def _bins_information(p, y, r, bins, table, floors, amps, *, cv, corr, corr_mm, 
     y, r = np.asarray(y, float), np.asarray(r, float)
     if extra is not None:
         y, r = np.append(y, extra[0]), np.append(r, extra[1])
-    steps = (1e-4, 1e-3, 1e-4)
-
-    def shapes(q):
-        return np.exp(-(_bin_elevations(q, y, r, bins) ** 2) / (2 * q[2] * q[2]))
-
-    g = shapes(p)
-    dg = []
-    for k, h in enumerate(steps):
-        hi, lo = p.copy(), p.copy()
-        hi[k] += h
-        lo[k] -= h
-        dg.append((shapes(hi) - shapes(lo)) / (2 * h))
+    g, dg = _bin_shapes(p, y, r, bins)
     u = _bin_elevations(p, y, r, bins)
     info = np.zeros((3, 3))
     scale = max(float(np.nanmax(table)), 1e-300)
