@@ -4,7 +4,8 @@
 its mean (E_avg), ``StreamingEnergy`` the same over a sliding window of pushed frames;
 ``vibration_energy`` follows the motor's actual frequency (``tracked``) or phase
 (``lockin``), or tapers the window (``tapered``), and gives a standard error;
-``locate_needle`` the shaft and tip in a heatmap.
+``locate_needle`` the shaft and tip in a heatmap; ``needle_echo`` the needle's own B-mode
+brightness along a located line.
 """
 
 from ._core import (
@@ -17,6 +18,7 @@ from ._core import (
     validate_band,
     validate_roi,
 )
+from ._echo import NeedleEcho, line_band, needle_echo
 from ._locate import NeedleEstimate, locate_needle
 from ._measure import (
     Measurement,
@@ -55,6 +57,7 @@ __all__ = [
     "EnergyEstimate",
     "MeasureSettings",
     "Measurement",
+    "NeedleEcho",
     "NeedleEstimate",
     "StreamingEnergy",
     "StreamingVibrationEnergy",
@@ -68,10 +71,12 @@ __all__ = [
     "estimate_frequency",
     "fit_reference",
     "frame_interval_jitter",
+    "line_band",
     "locate_needle",
     "measure",
     "measure_heatmap",
     "min_frames",
+    "needle_echo",
     "noise_floor",
     "resample_uniform",
     "rigid_shifts",
