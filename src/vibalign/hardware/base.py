@@ -83,6 +83,12 @@ class FrameSource(Device):
     def acquire(self, n_frames: int) -> FrameBatch:
         """The next ``n_frames`` consecutive frames and their timestamps."""
 
+    @property
+    def pixel_mm(self) -> tuple[float, float] | None:
+        """``(row_mm, col_mm)``: the image's pixel size where the source knows it (the
+        simulator does; a frame grabber does not), else ``None``."""
+        return None
+
 
 class ProbeRobot(Device):
     """A robot holding the probe.

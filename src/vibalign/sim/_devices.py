@@ -149,6 +149,11 @@ class SimFrameSource(_SimDevice, FrameSource):
     def frame_shape(self) -> tuple[int, int]:
         return tuple(self._world.imaging.shape)  # type: ignore[return-value]
 
+    @property
+    def pixel_mm(self) -> tuple[float, float]:
+        dz, dx = self._world.imaging.pixel_mm
+        return (float(dz), float(dx))
+
     def inject_timeout(self) -> None:
         """Make the next :meth:`acquire` raise :class:`~vibalign.FrameTimeoutError`."""
         self._timeout = True
