@@ -225,3 +225,26 @@ class AnalyticWorld:
         frames[:, self.mask] += sig[:, None]
         self.clock += n / self.fs
         return FrameBatch(frames=frames, fs=self.fs, timestamps=t)
+
+
+class NoPixelSizeSource(FrameSource):
+    """The simulator's frames from a source that does not know its pixel size."""
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    fs = property(lambda self: self.inner.fs)
+    frame_shape = property(lambda self: self.inner.frame_shape)
+
+    def connect(self):
+        self.inner.connect()
+
+    @property
+    def is_connected(self):
+        return self.inner.is_connected
+
+    def close(self):
+        self.inner.close()
+
+    def acquire(self, n_frames):
+        return self.inner.acquire(n_frames)

@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from doubles import NoPixelSizeSource
 
 from vibalign import ConfigError, InputError
 from vibalign.control import RestoreConfig, replay_session, restore
@@ -105,8 +106,10 @@ def test_combined_needs_width_and_pixel_size():
     with pytest.raises(InputError, match="width"):
         initial_combined_state(RestoreConfig(axis="both"))
     w = sim_world(seed=1, preset="small")
-    with pytest.raises(InputError, match="pixel_mm"):
-        restore(w.robot, w.source, w.vibrator, RestoreConfig(axis="both", width=1.4))
+    with pytest.raises(InputError, match="pixel_mm"):  # a source that does not know it
+        restore(
+            w.robot, NoPixelSizeSource(w.source), w.vibrator, RestoreConfig(axis="both", width=1.4)
+        )
 
 
 def _small_config(world) -> RestoreConfig:

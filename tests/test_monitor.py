@@ -115,7 +115,7 @@ def test_sim_drift_moves_the_probe_by_the_script():
 
 
 # -- closed loop in the simulator ------------------------------------------------------------
-def _monitor(seed, *, auto, drift_mm=2.5, sinks=(), duration=30.0):
+def _monitor(seed, *, auto, drift_mm=2.5, sinks=(), duration=40.0):
     w = sim_world(seed=seed, preset="small")
     m = Monitor(
         w,
@@ -253,7 +253,7 @@ def test_restore_after_a_stop_restarts_the_vibrator_and_monitoring_resumes():
             m.request_restore()
 
     m.subscribe(operator, heatmap=False)
-    res = m.run(duration_s=30.0)
+    res = m.run(duration_s=40.0)  # the restoration, its echo windows, a new reference
     assert acted == ["stop", "restore"]
     kinds = [e.kind for e in res.events]
     assert (

@@ -48,7 +48,7 @@ class RecordingSink:
 def test_restore_translation_and_records_everything(offset):
     world = AnalyticWorld(GAUSS, offset=offset, seed=1)
     sink = RecordingSink()
-    cfg = RestoreConfig(e_max=1.01)
+    cfg = RestoreConfig(e_max=1.01, echo_refine=False)  # an energy landscape: no B-mode
     session = run(world, cfg, sinks=[sink], meta={"world": "analytic"})
     assert isinstance(session, Session)
     assert session.status == "converged", session.message

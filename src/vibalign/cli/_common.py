@@ -114,6 +114,16 @@ RegionOption = Annotated[
     ),
 ]
 
+EchoOption = Annotated[
+    bool | None,
+    typer.Option(
+        "--echo/--no-echo",
+        help="One axis, strategies flank and model: read the needle's own B-mode echo about "
+        "the energy's estimate and end at its peak (RestoreConfig.echo_refine; left out: "
+        "the configuration's setting).",
+    ),
+]
+
 SimKernelsOption = Annotated[
     str | None,
     typer.Option(

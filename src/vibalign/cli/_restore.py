@@ -13,6 +13,7 @@ import typer
 
 from ._common import (
     BenchMetricOption,
+    EchoOption,
     MotionOption,
     NormaliseOption,
     RegionOption,
@@ -116,6 +117,7 @@ def register(app: typer.Typer) -> None:
             ),
         ] = None,
         region: RegionOption = None,
+        echo: EchoOption = None,
         record: Annotated[
             Path | None, typer.Option("--record", help="Write the session (HDF5).")
         ] = None,
@@ -193,6 +195,8 @@ def register(app: typer.Typer) -> None:
             cfg = cfg.replace(pixel_mm=pixel_mm)
         if region:
             cfg = cfg.replace(region=region)
+        if echo is not None:
+            cfg = cfg.replace(echo_refine=echo)
         if world != "sim" and (offset_mm or rotation_deg):
             raise fail("--offset-mm / --rotation-deg only apply to --world sim")
         if dry_run and world != "ur":
@@ -253,6 +257,9 @@ def register(app: typer.Typer) -> None:
             out["truth_after"] = after
         if record:
             out["record"] = str(record)
+        if session.meta.get("echo"):
+            out["echo"] = session.meta["echo"]
+            warn(session.meta["echo"])
         if json_out:
             echo_json(out)
         else:
@@ -344,7 +351,7 @@ def register(app: typer.Typer) -> None:
             vibrator=vibrator,
         )  # fmt: skip
         with w:
-            if w.sim is not None and base.pixel_mm is None and (region or axis == "both"):
+            if w.sim is not None and base.pixel_mm is None and base.needs_pixel_mm:
                 base = base.replace(pixel_mm=float(w.sim.imaging.pixel_mm[1]))
             result = calibrate(
                 w.robot,
@@ -491,6 +498,7 @@ def register(app: typer.Typer) -> None:
         ] = None,
         metric: BenchMetricOption = "paper",
         region: RegionOption = None,
+        echo: EchoOption = None,
         sim_kernels: SimKernelsOption = None,
         sim_device: SimDeviceOption = None,
     ) -> None:
@@ -512,6 +520,7 @@ def register(app: typer.Typer) -> None:
             scheduler=scheduler,
             metric=metric,
             region=region,
+            echo=echo,
         )
         if json_out:
             echo_json(result["summary"])

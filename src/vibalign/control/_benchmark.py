@@ -127,6 +127,7 @@ def reference_configs(
     metric: str = "paper",
     pool: TaskPool | None = None,
     region: str | None = None,
+    echo: bool | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Calibrate each axis once on a reference world (its own tissue seed).
 
@@ -137,7 +138,9 @@ def reference_configs(
     The axes are independent tasks: ``workers``/``scheduler`` run them side by side
     (see :func:`map_tasks`; or ``pool``, workers kept for the trials that follow), with
     the same result.  ``metric`` is the energy every window is measured with
-    (``RestoreConfig.metric``), ``region`` where it is averaged (``RestoreConfig.region``).
+    (``RestoreConfig.metric``), ``region`` where it is averaged (``RestoreConfig.region``),
+    ``echo`` whether the runs read the needle's echo (``RestoreConfig.echo_refine``;
+    ``None``: its default).
     """
     _check_geometry(geometry)
     todo = [axis.value for axis in Axis if axis.value in axes]
@@ -151,6 +154,7 @@ def reference_configs(
         [geometry] * n,
         [metric] * n,
         [region] * n,
+        [echo] * n,
         workers=max(1, min(workers, n)),
         scheduler=scheduler,
         pool=pool,
@@ -166,6 +170,7 @@ def _reference_axis(
     geometry: str,
     metric: str = "paper",
     region: str | None = None,
+    echo: bool | None = None,
 ) -> dict[str, Any]:
     """One axis of :func:`reference_configs` (top-level so that workers can run it)."""
     from ..hardware._worlds import sim_world
@@ -174,7 +179,9 @@ def _reference_axis(
     axis = Axis(axis)
     w = sim_world(seed=seed, preset=preset, **_placement(geometry, 5.0, preset))
     base = RestoreConfig(axis=axis, metric=metric, region=region)
-    if region is not None:
+    if echo is not None:
+        base = base.replace(echo_refine=echo)
+    if base.needs_pixel_mm:
         base = base.replace(pixel_mm=float(w.sim.imaging.pixel_mm[1]))
     cal = calibrate(w.robot, w.source, w.vibrator, axis=axis, config=base)
     cfg = cal.config.replace(e_max=None, strategy=strategy)
@@ -321,13 +328,16 @@ def run_paper_benchmark(
     scheduler: str | None = None,
     metric: str = "paper",
     region: str | None = None,
+    echo: bool | None = None,
 ) -> dict[str, Any]:
     """Run the protocol; write ``out`` (JSON) and a box plot next to it.
 
     ``geometry`` places the needles (see :func:`trial_specs`); ``scheduler`` runs the
     trials on Dask instead of ``workers`` local processes (see :func:`map_tasks`);
     ``metric`` is the energy measured (``RestoreConfig.metric``: paper, tracked, lockin,
-    tapered), ``region`` where it is averaged (``RestoreConfig.region``: None or shaft).
+    tapered), ``region`` where it is averaged (``RestoreConfig.region``: None or shaft),
+    ``echo`` whether the runs read the needle's echo (``RestoreConfig.echo_refine``;
+    ``None``: its default).
 
     Returns
     -------
@@ -352,6 +362,7 @@ def run_paper_benchmark(
             metric=metric,
             pool=pool,
             region=region,
+            echo=echo,
         )
         if log:
             where = f"Dask {scheduler}" if scheduler else f"{workers} worker(s)"
@@ -366,6 +377,7 @@ def run_paper_benchmark(
         "strategy": strategy,
         "metric": metric,
         "region": region,
+        "echo": configs[axes[0]]["config"].get("echo_refine"),
         "preset": preset,
         "geometry": geometry,
         "paper": PAPER_FIGURES,

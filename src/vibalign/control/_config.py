@@ -28,6 +28,8 @@ _AXIS_DEFAULTS: dict[Axis, dict[str, float]] = {
         "max_step": 2.0,
         "flank": 2.0,
         "peak_tolerance": 0.1,
+        "echo_step": 0.4,
+        "echo_refine": True,
     },
     Axis.ROTATION: {
         "probe_step": 2.5,
@@ -36,6 +38,8 @@ _AXIS_DEFAULTS: dict[Axis, dict[str, float]] = {
         "max_step": 5.0,
         "flank": 10.0,
         "peak_tolerance": 0.5,
+        "echo_step": 2.0,
+        "echo_refine": True,
     },
     # axis "both": the one-unit fields are the translation's (mm); the rotation has its
     # own named fields (rotation_probe_step, rotation_flank, rotation_tolerance)
@@ -46,6 +50,8 @@ _AXIS_DEFAULTS: dict[Axis, dict[str, float]] = {
         "max_step": 2.0,
         "flank": 1.5,
         "peak_tolerance": 0.25,
+        "echo_step": 0.4,
+        "echo_refine": False,
     },
 }
 
@@ -57,6 +63,9 @@ _NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 def _axis_default(name: str) -> Any:
     """Left out (None): the per-axis default, filled in before validation (set after)."""
     t, r = (_AXIS_DEFAULTS[a][name] for a in (Axis.TRANSLATION, Axis.ROTATION))
+    if isinstance(t, bool):
+        return Field(description=f"left out: {str(t).lower()} for translation, "
+                     f"{str(r).lower()} for rotation")  # fmt: skip
     hint = f"left out: {t:g} for translation (mm), {r:g} for rotation (deg)"
     return Field(description=hint)
 
@@ -331,6 +340,40 @@ class RestoreConfig(Settings):
         Axis "both": the model fitted to the windows: ``"profile"`` (the heatmap's energy
         along the shaft, per lateral bin) or ``"ridge"`` (E_avg only, with the shaft's
         extent as the lever arm).
+    echo_refine : bool
+        Left out: true for translation and rotation, false for axis "both" (measured,
+        docs/results.md, "The needle's echo").  Strategies "flank" and "model", one axis
+        (the others ignore it): where the energy converges, take three
+        windows at ``-echo_step``, 0 and ``+echo_step`` about its estimate and go to the
+        vertex of the needle's own B-mode brightness there
+        (:func:`~vibalign.energy.needle_echo`, in a band of ``echo_half_width_mm``
+        about the shaft located in the most energetic window).  Near the plane the
+        energy's peak is set by the tissue's speckle, the needle's echo by the needle
+        (docs/algorithm.md, "The needle's echo").  Needs ``pixel_mm`` (:func:`restore`
+        takes it from a source that reports it; without it the run goes without the
+        echo and its session's ``meta["echo"]`` says why).  When the needle
+        does not stand out of the tissue beside it (contrast below
+        ``echo_min_contrast``) the run ends at the energy's estimate, as without.
+    echo_step : float
+        Spacing of the three echo windows (mm or deg; left out: 0.4 mm, 2 deg, about
+        the echo's own width: closer windows see the curvature of its bumps).
+    echo_half_width_mm : float
+        Half width (mm) of the band the echo is read in: the located line's error and
+        the shaft's radius.
+    echo_min_contrast : float
+        The needle's echo must exceed the tissue beside it by this many robust
+        standard deviations (:attr:`~vibalign.energy.NeedleEcho.contrast`) in every
+        echo window, else the echo is not used.
+    echo_min_span : float
+        The three echo windows must differ by at least this much (grey levels of the
+        8-bit B-mode, max less min), else the echo is flat there and the run ends at
+        the energy's estimate.  1.0: below the least span of the triples about the
+        needle plane measured in the simulator (1.05, rotation) and four to eight times
+        the level's window-to-window noise (0.13-0.26 grey levels, docs/algorithm.md),
+        so a flat echo passes less than once in a thousand.
+    echo_shifts : int
+        When an end of the three is the brightest, the three move by ``echo_step``
+        towards it, at most this many times.
     limits : SafetyLimits
     """
 
@@ -400,6 +443,12 @@ class RestoreConfig(Settings):
     profile_corr: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.3
     profile_corr_mm: _Positive = 0.2
     combined_model: Literal["profile", "ridge"] = "profile"
+    echo_refine: Annotated[bool | None, _axis_default("echo_refine")] = None
+    echo_step: Annotated[_Positive | None, _axis_default("echo_step")] = None
+    echo_half_width_mm: _Positive = 1.5
+    echo_min_contrast: _NonNegative = 2.0
+    echo_min_span: _NonNegative = 1.0
+    echo_shifts: Annotated[int, Field(ge=0)] = 2
     limits: Annotated[SafetyLimits, Field(strict=False)] = Field(default_factory=SafetyLimits)
 
     @model_validator(mode="before")
@@ -460,6 +509,20 @@ class RestoreConfig(Settings):
                 f"{self.limits.max_step_deg}"
             )
         return self
+
+    @property
+    def uses_echo(self) -> bool:
+        """Whether the run reads the needle's echo: ``echo_refine`` on one axis under
+        strategy "flank" or "model" (the literal Algorithm 1, "refine" and axis "both"
+        do not)."""
+        return (
+            self.echo_refine and self.axis is not Axis.BOTH and self.strategy in ("flank", "model")
+        )
+
+    @property
+    def needs_pixel_mm(self) -> bool:
+        """Whether a run needs ``pixel_mm``: axis "both", a ``region`` or the echo."""
+        return self.axis is Axis.BOTH or self.region is not None or self.uses_echo
 
     @property
     def flank_distance(self) -> float:

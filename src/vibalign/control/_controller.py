@@ -63,6 +63,7 @@ class Phase(enum.Enum):
     PROBE_STEP = "probe_step"  # Phase 1: E1 after the predefined step S
     SEEK = "seek"  # Phase 2: proportional steps on the energy difference
     REFINE = "refine"  # beyond the paper: parabolic refinement around the peak
+    ECHO = "echo"  # beyond the paper: the needle's own echo about the energy's estimate
     DONE = "done"
 
 
@@ -91,8 +92,15 @@ class Observation:
         ``None`` or ``nan``: not measured.
     line_confidence : float or None
         Confidence of the shaft's line in the window's heatmap under ``region="shaft"``
-        (:attr:`vibalign.energy.Measurement.line_confidence`; 0: no line);
-        ``None``: not measured (see ``RestoreConfig.prefer_line``).
+        or ``echo_refine`` (:attr:`vibalign.energy.Measurement.line_confidence`; 0: no
+        line); ``None``: not measured (see ``RestoreConfig.prefer_line``).
+    line_px : ((c0, r0), (c1, r1)) or None
+        Under ``echo_refine``: the shaft's segment located in the window's heatmap
+        (:attr:`vibalign.energy.NeedleEstimate.line_px`); ``None``: none found.
+    echo, echo_contrast : float or None
+        Under ``echo_refine``, in phase "echo": the needle's brightness in this window
+        within the band about :attr:`ControllerState.echo_line`
+        (:class:`vibalign.energy.NeedleEcho` ``level`` and ``contrast``).
     """
 
     energy: float
@@ -102,6 +110,9 @@ class Observation:
     elapsed_s: float | None = None
     stderr: float | None = None
     line_confidence: float | None = None
+    line_px: tuple[tuple[float, float], tuple[float, float]] | None = None
+    echo: float | None = None
+    echo_contrast: float | None = None
 
     @property
     def has_signal_info(self) -> bool:
@@ -155,6 +166,14 @@ class ControllerState:
     center: float | None = None
     goal: float | None = None
     status: str | None = None
+    # echo_refine: the most energetic window's line (and its E), the band the echo is
+    # read in once phase "echo" starts, its centre, the windows read, the shifts made
+    best_line: tuple[tuple[float, float], tuple[float, float]] | None = None
+    best_line_energy: float = -1.0
+    echo_line: tuple[tuple[float, float], tuple[float, float]] | None = None
+    echo_center: float | None = None
+    echo_points: tuple[tuple[float, float], ...] = ()
+    echo_shifts: int = 0
 
     @property
     def e_ref(self) -> float:
@@ -449,12 +468,16 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
             "step: observation needs a finite energy >= 0 and a finite position, got "
             f"{o.energy}, {o.position}"
         )
-    for name in ("noise_floor", "spread", "elapsed_s", "stderr", "line_confidence"):
+    for name in ("noise_floor", "spread", "elapsed_s", "stderr", "line_confidence", "echo",
+                 "echo_contrast"):  # fmt: skip
         v = getattr(o, name)
         if v is not None and not isinstance(v, (int, float)):
             raise InputError(f"step: observation {name} must be a number or None, got {v!r}")
     cfg = state.config
     conf = o.line_confidence
+    line = _clean_line(o.line_px)
+    if line is not None and o.energy > state.best_line_energy:
+        state = dataclasses.replace(state, best_line=line, best_line_energy=float(o.energy))
     obs = Observation(
         energy=float(o.energy),
         position=relative_to_drift(cfg, float(o.position), o.elapsed_s),
@@ -463,6 +486,9 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
         elapsed_s=None if o.elapsed_s is None else float(o.elapsed_s),
         stderr=None if o.stderr is None else float(o.stderr),
         line_confidence=None if conf is None or not math.isfinite(conf) else float(conf),
+        line_px=line,
+        echo=_finite(o.echo),
+        echo_contrast=_finite(o.echo_contrast),
     )
     signal = sees_signal(cfg, obs)
     state = dataclasses.replace(
@@ -490,6 +516,26 @@ def step(state: ControllerState, observation: Observation) -> tuple[ControllerSt
         return _moved(new, Command(move=move, note="no signal: other side"))
     new, cmd = _step(state, obs, history)
     return _moved(new, cmd)
+
+
+def _finite(v) -> float | None:
+    return None if v is None or not math.isfinite(v) else float(v)
+
+
+def _clean_line(line) -> tuple[tuple[float, float], tuple[float, float]] | None:
+    """A located segment as two (col, row) float pairs; None for none or a bad one."""
+    if line is None:
+        return None
+    try:
+        (c0, r0), (c1, r1) = line
+        out = ((float(c0), float(r0)), (float(c1), float(r1)))
+    except (TypeError, ValueError):
+        raise InputError(
+            f"step: observation line_px must be two (col, row) points, got {line!r}"
+        ) from None
+    if not all(math.isfinite(v) for q in out for v in q) or out[0] == out[1]:
+        return None
+    return out
 
 
 def _moved(state: ControllerState, cmd: Command) -> tuple[ControllerState, Command]:
@@ -538,6 +584,9 @@ def _step(state: ControllerState, obs: Observation, history) -> tuple[Controller
             return _done(state, obs, history, "max_iterations")
         final = state.status or "converged"
         return _done(dataclasses.replace(state, goal=None), obs, history, final, remaining)
+
+    if state.phase is Phase.ECHO:
+        return last_call(*_echo_step(base, state, obs, history))
 
     if state.phase is Phase.MEASURE_START:
         new = dataclasses.replace(base, phase=Phase.PROBE_STEP, origin=p, direction=1)
@@ -670,7 +719,7 @@ def _flank_step(base, state, obs, history, center: float, refinements: int):
     if c is None or not (lo <= c <= hi):
         c = flank_center(found, width=width)
     if refinements + 1 >= cfg.refine_iterations or abs(c - center) < cfg.min_step:
-        return _done(state, obs, history, "converged", c - p, "to centre")
+        return _converged(base, state, obs, history, c, "to centre")
     return _flank_step(base, state, obs, history, c, refinements + 1)
 
 
@@ -800,7 +849,7 @@ def _model_step(base, state, obs, history, e_low: float):
     ):
         half = fit.half_width(cfg.confidence_z)
         if half <= cfg.peak_tolerance:
-            return _done(state, obs, history, "converged", fit.center - p, "to peak")
+            return _converged(base, state, obs, history, fit.center, "to peak")
         x = next_position(cfg, fit, history, sigmas, floor=obs.noise_floor)
         if used + windows(p, x) + max(windows(x, fit.center), 1) > cfg.max_positions:
             return _done(state, obs, history, "budget", fit.center - p, "to estimate")
@@ -818,3 +867,76 @@ def _model_step(base, state, obs, history, e_low: float):
         return _done(state, obs, history, "budget", estimate - p, "to estimate")
     new = dataclasses.replace(base, phase=Phase.SEEK, direction=1 if target >= p else -1)
     return new, Command(move=target - p, note=note)
+
+
+# -- the needle's echo (RestoreConfig.echo_refine) ---------------------------------------
+def _converged(base, state, obs, history, center: float, note: str):
+    """The energy's estimate is ``center``: end there, or (``echo_refine``, a line seen)
+    read the needle's echo about it first (:func:`_echo_step`)."""
+    cfg = base.config
+    if cfg.uses_echo and base.best_line is not None:
+        new = dataclasses.replace(
+            base, phase=Phase.ECHO, echo_line=base.best_line, echo_center=float(center),
+            echo_points=(), echo_shifts=0,
+        )  # fmt: skip
+        return _echo_next(new, state, obs, history)
+    return _done(state, obs, history, "converged", center - obs.position, note)
+
+
+def _echo_targets(cfg: RestoreConfig, center: float) -> list[float]:
+    """The three echo windows about ``center``, inside the travel."""
+    travel = cfg.limits.max_travel(cfg.axis)
+    d = cfg.echo_step
+    return [min(max(center + k * d, -travel), travel) for k in (-1, 0, 1)]
+
+
+def _echo_read(cfg: RestoreConfig, points, target: float):
+    """The echo window read closest to ``target`` (within ``flank_reuse`` echo steps)."""
+    near = [q for q in points if abs(q[0] - target) <= cfg.flank_reuse * cfg.echo_step]
+    return min(near, key=lambda q: abs(q[0] - target)) if near else None
+
+
+def _echo_next(new, state, obs, history):
+    """Go to the nearest echo window not read yet, or decide from the three."""
+    cfg = new.config
+    p = obs.position
+    targets = _echo_targets(cfg, new.echo_center)
+    read = [_echo_read(cfg, new.echo_points, t) for t in targets]
+    missing = [t for t, r in zip(targets, read, strict=True) if r is None]
+    if missing:
+        target = min(missing, key=lambda t: abs(t - p))
+        return new, Command(move=target - p, note="echo")
+    (xl, yl), (xm, ym), (xh, yh) = read
+    if len({xl, xm, xh}) < 3:  # squeezed by the travel limit: the energy's estimate
+        return _done(state, obs, history, "converged", new.echo_center - p, "to centre")
+    if max(yl, ym, yh) - min(yl, ym, yh) < cfg.echo_min_span:  # flat: it tells nothing
+        c = new.echo_center
+        return _done(state, obs, history, "converged", c - p, "to centre (flat echo)")
+    if ym >= yl and ym >= yh:
+        # a log-compressed Gaussian echo is a parabola in grey levels
+        v = parabolic_peak([xl, xm, xh], [yl, ym, yh], log=False)
+        v = min(max(v, xl), xh)
+        return _done(state, obs, history, "converged", v - p, "to echo peak")
+    best = (xl, yl) if yl > yh else (xh, yh)
+    if new.echo_shifts < cfg.echo_shifts:  # the echo rises beyond an end: move the three
+        moved = dataclasses.replace(new, echo_center=best[0], echo_shifts=new.echo_shifts + 1)
+        return _echo_next(moved, state, obs, history)
+    return _done(state, obs, history, "converged", best[0] - p, "to echo best")
+
+
+def _echo_step(base, state, obs, history):
+    """Phase "echo": take the window's echo, then the next window or the decision.
+
+    A window whose echo is missing or does not stand out of the tissue beside it
+    (``echo_min_contrast``) ends the run at the energy's estimate: the needle is not
+    seen well enough to trust its brightness over the energy.
+    """
+    cfg = base.config
+    ok = obs.echo is not None and (
+        obs.echo_contrast is not None and obs.echo_contrast >= cfg.echo_min_contrast
+    )
+    if not ok:
+        c = float(state.echo_center)
+        return _done(state, obs, history, "converged", c - obs.position, "to centre (no echo)")
+    new = dataclasses.replace(base, echo_points=(*state.echo_points, (obs.position, obs.echo)))
+    return _echo_next(new, state, obs, history)

@@ -31,7 +31,9 @@ from ..energy import (
     MeasureSettings,
     bandpass_energy,
     energy_metric,
+    locate_needle,
     measure,
+    needle_echo,
     validate_band,
 )
 from ..session import Acquisition, Session
@@ -202,6 +204,7 @@ class _Controlled:
         line = None
         if cfg.region is not None:  # whether the heatmap shows the shaft's line
             line = acq.extra["line_confidence"] = float(m.line_confidence)
+        echo = _echo_view(cfg, self.state.echo_line, m, batch, acq)
         self.state, command = step(
             self.state,
             Observation(
@@ -212,6 +215,9 @@ class _Controlled:
                 elapsed_s=elapsed,
                 stderr=m.stderr,
                 line_confidence=line,
+                line_px=echo["line_px"],
+                echo=echo["echo"],
+                echo_contrast=echo["echo_contrast"],
             ),
         )
         self.command = command
@@ -245,6 +251,29 @@ class _Controlled:
                 True,
             )
         return None
+
+
+def _echo_view(cfg: RestoreConfig, echo_line, m: Measurement, batch, acq: Acquisition) -> dict:
+    """Under ``echo_refine``: the shaft's segment in this window's heatmap, and (in
+    phase "echo") the needle's echo in the controller's band; recorded in
+    ``acq.extra`` (``line_px``, ``echo_line_confidence``, ``echo``, ``echo_contrast``)
+    so that a replay feeds the same observation back."""
+    out: dict[str, Any] = dict(line_px=None, echo=None, echo_contrast=None)
+    if not cfg.uses_echo:
+        return out
+    # a debiased lock-in heatmap can dip below 0 where there is no vibration
+    est = locate_needle(np.clip(np.asarray(m.heatmap, dtype=np.float64), 0.0, None), roi=cfg.roi)
+    acq.extra["echo_line_confidence"] = float(est.confidence)
+    if est.confidence > 0:
+        out["line_px"] = tuple(tuple(map(float, q)) for q in est.line_px)
+        acq.extra["line_px"] = [list(q) for q in out["line_px"]]
+    if echo_line is not None:
+        e = needle_echo(
+            batch.frames, echo_line, half_width_px=cfg.echo_half_width_mm / cfg.pixel_mm
+        )
+        out["echo"], out["echo_contrast"] = float(e.level), float(e.contrast)
+        acq.extra["echo"], acq.extra["echo_contrast"] = out["echo"], out["echo_contrast"]
+    return out
 
 
 class _CombinedControlled(_Controlled):
@@ -592,11 +621,20 @@ def restore(
     if not isinstance(config, RestoreConfig):
         raise InputError("restore: config must be a RestoreConfig (see RestoreConfig.from_toml)")
     axis = config.axis
+    known = getattr(source, "pixel_mm", None)  # a source that knows its image's pixels
+    if config.pixel_mm is None and config.needs_pixel_mm and known is not None:
+        config = config.replace(pixel_mm=float(known[1]))  # the columns, mm
     if axis is Axis.BOTH and config.pixel_mm is None:
         raise InputError(
             "axis 'both' needs the image's lateral pixel size: set pixel_mm (mm per column; "
             "--pixel-mm on the command line)"
         )
+    echo_off = None
+    if config.uses_echo and config.pixel_mm is None:
+        # the echo band is sized in mm; without the pixel size the run is the energy's
+        # alone (as before the echo), and the session's meta says so
+        echo_off = "echo_refine off: the pixel size is unknown (set pixel_mm, --pixel-mm)"
+        config = config.replace(echo_refine=False)
     if truth is None:
         truth = getattr(source, "truth", None) or getattr(robot, "truth", None)
         truth = truth if callable(truth) else None
@@ -607,6 +645,7 @@ def restore(
         "vibalign_version": __version__,
         "numpy_version": np.__version__,
         "started_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        **({"echo": echo_off} if echo_off else {}),
         **(meta or {}),
     }
     return _drive(

@@ -197,6 +197,8 @@ def replay_session(path: str | os.PathLike, *, config=None) -> ReplayReport:
                 "spread": (r.extra or {}).get("spread"),
                 "elapsed_s": (r.extra or {}).get("elapsed_s"),
                 "stderr": (r.extra or {}).get("stderr"),
+                # echo_refine: the located segment and the needle's echo, as recorded
+                **{k: (r.extra or {}).get(k) for k in ("line_px", "echo", "echo_contrast")},
                 # recomputed where the frames are, else as recorded (region "shaft" only;
                 # sessions recorded before the controller read it have none)
                 "line_confidence": (
@@ -321,4 +323,7 @@ def _observation(energy, position, extra) -> Observation:
         elapsed_s=num("elapsed_s"),
         stderr=num("stderr"),
         line_confidence=num("line_confidence"),
+        line_px=extra.get("line_px"),
+        echo=num("echo"),
+        echo_contrast=num("echo_contrast"),
     )

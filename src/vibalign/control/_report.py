@@ -73,8 +73,7 @@ def run_restoration(
     t0 = time.perf_counter()
     sim = world.sim
     cfg = config
-    needs_pixel = cfg.axis is Axis.BOTH or cfg.region is not None
-    if needs_pixel and cfg.pixel_mm is None and sim is not None:
+    if cfg.needs_pixel_mm and cfg.pixel_mm is None and sim is not None:
         cfg = cfg.replace(pixel_mm=float(sim.imaging.pixel_mm[1]))  # columns, mm
     cal = None
     if calibrate_first:
