@@ -174,6 +174,7 @@ class ControllerState:
     echo_center: float | None = None
     echo_points: tuple[tuple[float, float], ...] = ()
     echo_shifts: int = 0
+    echo_tried: bool = False
 
     @property
     def e_ref(self) -> float:
@@ -624,6 +625,10 @@ def _step(state: ControllerState, obs: Observation, history) -> tuple[Controller
         converged = abs(gain) < cfg.threshold and e > e_low
         if cfg.strategy != "paper" and (converged or gain < 0):
             target = peak_estimate(history, e_low=e_low, margin=margin)
+            if target is not None and cfg.strategy == "flank" and _echo_ready(base):
+                # the echo narrows what the flanks would (measured: as close, a window
+                # fewer); the flanks still decide where the echo cannot be read
+                return last_call(*_converged(base, state, obs, history, target, "to centre"))
             if target is not None and cfg.strategy == "flank":
                 return last_call(*_flank_step(base, state, obs, history, target, 0))
             if target is not None:
@@ -870,17 +875,32 @@ def _model_step(base, state, obs, history, e_low: float):
 
 
 # -- the needle's echo (RestoreConfig.echo_refine) ---------------------------------------
+def _echo_ready(st: ControllerState) -> bool:
+    """The echo can be read: ``echo_refine`` applies, a window showed the shaft's line,
+    and this run has not tried the echo yet."""
+    return st.config.uses_echo and st.best_line is not None and not st.echo_tried
+
+
 def _converged(base, state, obs, history, center: float, note: str):
     """The energy's estimate is ``center``: end there, or (``echo_refine``, a line seen)
     read the needle's echo about it first (:func:`_echo_step`)."""
-    cfg = base.config
-    if cfg.uses_echo and base.best_line is not None:
+    if _echo_ready(base):
         new = dataclasses.replace(
             base, phase=Phase.ECHO, echo_line=base.best_line, echo_center=float(center),
-            echo_points=(), echo_shifts=0,
+            echo_points=(), echo_shifts=0, echo_tried=True,
         )  # fmt: skip
         return _echo_next(new, state, obs, history)
     return _done(state, obs, history, "converged", center - obs.position, note)
+
+
+def _echo_gone(new, state, obs, history, note: str):
+    """The echo cannot decide: strategy "flank" measures its flanks about the energy's
+    estimate (the echo phase took their place), "model" ends at its estimate."""
+    c = float(new.echo_center)
+    if new.config.strategy == "flank":
+        back = dataclasses.replace(new, phase=Phase.REFINE)
+        return _flank_step(back, state, obs, history, c, 0)
+    return _done(state, obs, history, "converged", c - obs.position, note)
 
 
 def _echo_targets(cfg: RestoreConfig, center: float) -> list[float]:
@@ -908,10 +928,9 @@ def _echo_next(new, state, obs, history):
         return new, Command(move=target - p, note="echo")
     (xl, yl), (xm, ym), (xh, yh) = read
     if len({xl, xm, xh}) < 3:  # squeezed by the travel limit: the energy's estimate
-        return _done(state, obs, history, "converged", new.echo_center - p, "to centre")
+        return _echo_gone(new, state, obs, history, "to centre")
     if max(yl, ym, yh) - min(yl, ym, yh) < cfg.echo_min_span:  # flat: it tells nothing
-        c = new.echo_center
-        return _done(state, obs, history, "converged", c - p, "to centre (flat echo)")
+        return _echo_gone(new, state, obs, history, "to centre (flat echo)")
     if ym >= yl and ym >= yh:
         # a log-compressed Gaussian echo is a parabola in grey levels
         v = parabolic_peak([xl, xm, xh], [yl, ym, yh], log=False)
@@ -928,15 +947,14 @@ def _echo_step(base, state, obs, history):
     """Phase "echo": take the window's echo, then the next window or the decision.
 
     A window whose echo is missing or does not stand out of the tissue beside it
-    (``echo_min_contrast``) ends the run at the energy's estimate: the needle is not
-    seen well enough to trust its brightness over the energy.
+    (``echo_min_contrast``) hands the decision back to the energy (:func:`_echo_gone`):
+    the needle is not seen well enough to trust its brightness over the energy.
     """
     cfg = base.config
     ok = obs.echo is not None and (
         obs.echo_contrast is not None and obs.echo_contrast >= cfg.echo_min_contrast
     )
     if not ok:
-        c = float(state.echo_center)
-        return _done(state, obs, history, "converged", c - obs.position, "to centre (no echo)")
+        return _echo_gone(base, state, obs, history, "to centre (no echo)")
     new = dataclasses.replace(base, echo_points=(*state.echo_points, (obs.position, obs.echo)))
     return _echo_next(new, state, obs, history)
