@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._errors import InputError
+from ._locate import segment_coords
 
 __all__ = ["NeedleEcho", "line_band", "needle_echo"]
 
@@ -43,12 +44,8 @@ def _coords(shape, line_px):
     the segment's length."""
     (c0, r0), (c1, r1) = _line(line_px)
     length = math.hypot(c1 - c0, r1 - r0)
-    dc, dr = (c1 - c0) / length, (r1 - r0) / length
-    mid_c, mid_r = 0.5 * (c0 + c1), 0.5 * (r0 + r1)
-    h, w = (int(v) for v in shape)
-    rr, cc = np.mgrid[0:h, 0:w]
-    along = (cc - mid_c) * dc + (rr - mid_r) * dr
-    across = -(cc - mid_c) * dr + (rr - mid_r) * dc
+    direction = ((c1 - c0) / length, (r1 - r0) / length)
+    along, across = segment_coords(shape, (0.5 * (c0 + c1), 0.5 * (r0 + r1)), direction)
     return along, across, length
 
 

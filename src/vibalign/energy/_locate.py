@@ -198,14 +198,10 @@ class NeedleEstimate:
         if not (math.isfinite(half) and half > 0):
             raise InputError(f"half_width_px must be > 0, got {half_width_px!r}")
         ext = 2.5 * half if extend_px is None else float(extend_px)
-        h, w = (int(v) for v in shape)
-        dc, dr = self.direction_px
         (c0, r0), (c1, r1) = self.line_px
-        mid_c, mid_r = 0.5 * (c0 + c1), 0.5 * (r0 + r1)
+        mid = (0.5 * (c0 + c1), 0.5 * (r0 + r1))
         reach = 0.5 * max(self.length_px, 4.0 * half) + ext
-        rr, cc = np.mgrid[0:h, 0:w]
-        along = (cc - mid_c) * dc + (rr - mid_r) * dr
-        perp = -(cc - mid_c) * dr + (rr - mid_r) * dc
+        along, perp = segment_coords(shape, mid, self.direction_px)
         return (np.abs(perp) <= half) & (np.abs(along) <= reach)
 
     def to_dict(self) -> dict[str, Any]:
@@ -229,6 +225,18 @@ class NeedleEstimate:
                 }
             )
         return out
+
+
+def segment_coords(shape, mid, direction) -> tuple[np.ndarray, np.ndarray]:
+    """``(along, across)``, each ``(H, W)``: every pixel's distance (pixels) along and
+    across a line through ``mid`` ``(col, row)`` with unit ``direction`` ``(dc, dr)``."""
+    h, w = (int(v) for v in shape)
+    dc, dr = direction
+    mid_c, mid_r = mid
+    rr, cc = np.mgrid[0:h, 0:w]
+    along = (cc - mid_c) * dc + (rr - mid_r) * dr
+    across = -(cc - mid_c) * dr + (rr - mid_r) * dc
+    return along, across
 
 
 def _check_heatmap(heatmap) -> np.ndarray:
