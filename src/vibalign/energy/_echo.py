@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .._errors import InputError
-from ._locate import segment_coords
+from ._locate import band_mask
 
 __all__ = ["NeedleEcho", "line_band", "needle_echo"]
 
@@ -39,16 +39,6 @@ def _line(line_px) -> tuple[tuple[float, float], tuple[float, float]]:
     return out
 
 
-def _coords(shape, line_px):
-    """Each pixel's distance along and across the segment, from its middle (pixels), and
-    the segment's length."""
-    (c0, r0), (c1, r1) = _line(line_px)
-    length = math.hypot(c1 - c0, r1 - r0)
-    direction = ((c1 - c0) / length, (r1 - r0) / length)
-    along, across = segment_coords(shape, (0.5 * (c0 + c1), 0.5 * (r0 + r1)), direction)
-    return along, across, length
-
-
 def line_band(
     shape, line_px, *, half_width_px: float, extend_px: float | None = None,
     across_px: tuple[float, float] | None = None,
@@ -61,11 +51,8 @@ def line_band(
         ``(H, W)`` of the image.
     line_px : ((c0, r0), (c1, r1))
         The segment's ends (pixels, ``(col, row)``), e.g. ``NeedleEstimate.line_px``.
-    half_width_px : float
-        Distance from the line (pixels) a pixel may lie at.
-    extend_px : float, optional
-        How far the band goes beyond each end (default 2.5 half widths).  A segment
-        shorter than four half widths is first lengthened to that about its middle.
+    half_width_px, extend_px : float
+        As for :meth:`~vibalign.energy.NeedleEstimate.region_mask` (the same band).
     across_px : (2,) tuple of float, optional
         Instead of ``|across| <= half_width_px``: ``lo <= |across| <= hi`` (two bands
         beside the line, for the background).
@@ -74,17 +61,11 @@ def line_band(
     -------
     mask : (H, W) ndarray of bool
     """
-    half = float(half_width_px)
-    if not (math.isfinite(half) and half > 0):
-        raise InputError(f"half_width_px must be > 0, got {half_width_px!r}")
-    ext = 2.5 * half if extend_px is None else float(extend_px)
-    along, across, length = _coords(shape, line_px)
-    reach = 0.5 * max(length, 4.0 * half) + ext
-    inside = np.abs(along) <= reach
-    if across_px is None:
-        return inside & (np.abs(across) <= half)
-    lo, hi = across_px
-    return inside & (np.abs(across) >= lo) & (np.abs(across) <= hi)
+    (c0, r0), (c1, r1) = line = _line(line_px)
+    length = math.hypot(c1 - c0, r1 - r0)
+    direction = ((c1 - c0) / length, (r1 - r0) / length)
+    return band_mask(shape, line, direction, half_width_px=half_width_px, extend_px=extend_px,
+                     across_px=across_px)  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -194,15 +194,10 @@ class NeedleEstimate:
         -------
         mask : (H, W) ndarray of bool
         """
-        half = float(half_width_px)
-        if not (math.isfinite(half) and half > 0):
-            raise InputError(f"half_width_px must be > 0, got {half_width_px!r}")
-        ext = 2.5 * half if extend_px is None else float(extend_px)
-        (c0, r0), (c1, r1) = self.line_px
-        mid = (0.5 * (c0 + c1), 0.5 * (r0 + r1))
-        reach = 0.5 * max(self.length_px, 4.0 * half) + ext
-        along, perp = segment_coords(shape, mid, self.direction_px)
-        return (np.abs(perp) <= half) & (np.abs(along) <= reach)
+        return band_mask(
+            shape, self.line_px, self.direction_px, half_width_px=half_width_px,
+            extend_px=extend_px,
+        )  # fmt: skip
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready values; ``*_mm`` keys only when the pixel size is known."""
@@ -225,6 +220,25 @@ class NeedleEstimate:
                 }
             )
         return out
+
+
+def band_mask(shape, line_px, direction, *, half_width_px, extend_px=None, across_px=None):
+    """The pixels within ``half_width_px`` of the segment ``line_px`` (unit ``direction``),
+    extended ``extend_px`` beyond each end (default 2.5 half widths; a segment shorter
+    than four half widths lengthened to that about its middle); with ``across_px``
+    ``(lo, hi)``, the two bands ``lo <= |across| <= hi`` beside it instead."""
+    half = float(half_width_px)
+    if not (math.isfinite(half) and half > 0):
+        raise InputError(f"half_width_px must be > 0, got {half_width_px!r}")
+    ext = 2.5 * half if extend_px is None else float(extend_px)
+    (c0, r0), (c1, r1) = line_px
+    length = math.hypot(c1 - c0, r1 - r0)
+    reach = 0.5 * max(length, 4.0 * half) + ext
+    along, perp = segment_coords(shape, (0.5 * (c0 + c1), 0.5 * (r0 + r1)), direction)
+    if across_px is None:
+        return (np.abs(perp) <= half) & (np.abs(along) <= reach)
+    lo, hi = across_px
+    return (np.abs(along) <= reach) & (np.abs(perp) >= lo) & (np.abs(perp) <= hi)
 
 
 def segment_coords(shape, mid, direction) -> tuple[np.ndarray, np.ndarray]:
