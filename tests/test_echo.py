@@ -117,8 +117,11 @@ def test_no_echo_contrast_ends_at_the_energys_estimate():
         7.5, cfg.replace(echo_refine=True), bias=1.0, echo_width=2.0, contrast=0.5, seed=3
     )  # fmt: skip
     assert status == "converged" and Phase.ECHO in phases
-    # the flanks the echo stood in for are measured after all
-    assert Phase.REFINE in phases[phases.index(Phase.ECHO) :]
+    assert Phase.REFINE not in phases[phases.index(Phase.ECHO) :]  # the flanks were read
+    # in place of the flanks: those are measured after all
+    skip = cfg.replace(echo_refine=True, echo_in_place_of_flanks=True)
+    _, status, _, phases = drive_echo(7.5, skip, bias=1.0, echo_width=2.0, contrast=0.5, seed=3)
+    assert status == "converged" and Phase.REFINE in phases[phases.index(Phase.ECHO) :]
     # the one echo window that showed no needle costs a window; the end is the same
     assert math.isclose(dim, plain, abs_tol=0.5 * cfg.min_step + 1e-9)
     assert n_dim <= n_plain + 2

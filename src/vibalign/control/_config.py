@@ -371,6 +371,13 @@ class RestoreConfig(Settings):
         needle plane measured in the simulator (1.05, rotation) and four to eight times
         the level's window-to-window noise (0.13-0.26 grey levels, docs/algorithm.md),
         so a flat echo passes less than once in a thousand.
+    echo_in_place_of_flanks : bool
+        Strategy "flank": read the echo as soon as the seek has bracketed the peak,
+        instead of after probing the energy's flanks (which then are measured only
+        where the echo cannot be read).  A window or so fewer and as close on the paired
+        benchmark draws, but at the edge of visibility under the realistic disturbances
+        with the whole image's E it lost a run the flanks kept (docs/results.md), so
+        off by default.
     echo_shifts : int
         When an end of the three is the brightest, the three move by ``echo_step``
         towards it, at most this many times.
@@ -449,6 +456,7 @@ class RestoreConfig(Settings):
     echo_min_contrast: _NonNegative = 2.0
     echo_min_span: _NonNegative = 1.0
     echo_shifts: Annotated[int, Field(ge=0)] = 2
+    echo_in_place_of_flanks: bool = False
     limits: Annotated[SafetyLimits, Field(strict=False)] = Field(default_factory=SafetyLimits)
 
     @model_validator(mode="before")

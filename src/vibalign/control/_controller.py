@@ -175,6 +175,7 @@ class ControllerState:
     echo_points: tuple[tuple[float, float], ...] = ()
     echo_shifts: int = 0
     echo_tried: bool = False
+    flanks_skipped: bool = False
 
     @property
     def e_ref(self) -> float:
@@ -625,10 +626,10 @@ def _step(state: ControllerState, obs: Observation, history) -> tuple[Controller
         converged = abs(gain) < cfg.threshold and e > e_low
         if cfg.strategy != "paper" and (converged or gain < 0):
             target = peak_estimate(history, e_low=e_low, margin=margin)
-            if target is not None and cfg.strategy == "flank" and _echo_ready(base):
-                # the echo narrows what the flanks would (measured: as close, a window
-                # fewer); the flanks still decide where the echo cannot be read
-                return last_call(*_converged(base, state, obs, history, target, "to centre"))
+            if target is not None and cfg.strategy == "flank" and cfg.echo_in_place_of_flanks:
+                if _echo_ready(base):  # the flanks decide where the echo cannot be read
+                    skip = dataclasses.replace(base, flanks_skipped=True)
+                    return last_call(*_converged(skip, state, obs, history, target, "to centre"))
             if target is not None and cfg.strategy == "flank":
                 return last_call(*_flank_step(base, state, obs, history, target, 0))
             if target is not None:
@@ -894,10 +895,10 @@ def _converged(base, state, obs, history, center: float, note: str):
 
 
 def _echo_gone(new, state, obs, history, note: str):
-    """The echo cannot decide: strategy "flank" measures its flanks about the energy's
-    estimate (the echo phase took their place), "model" ends at its estimate."""
+    """The echo cannot decide: the energy's estimate, or (``echo_in_place_of_flanks``)
+    strategy "flank" measures the flanks the echo phase took the place of."""
     c = float(new.echo_center)
-    if new.config.strategy == "flank":
+    if new.flanks_skipped:
         back = dataclasses.replace(new, phase=Phase.REFINE)
         return _flank_step(back, state, obs, history, c, 0)
     return _done(state, obs, history, "converged", c - obs.position, note)
