@@ -92,8 +92,8 @@ class Observation:
         ``None`` or ``nan``: not measured.
     line_confidence : float or None
         Confidence of the shaft's line in the window's heatmap under ``region="shaft"``
-        or ``echo_refine`` (:attr:`vibalign.energy.Measurement.line_confidence`; 0: no
-        line); ``None``: not measured (see ``RestoreConfig.prefer_line``).
+        (:attr:`vibalign.energy.Measurement.line_confidence`; 0: no line);
+        ``None``: not measured (see ``RestoreConfig.prefer_line``).
     line_px : ((c0, r0), (c1, r1)) or None
         Under ``echo_refine``: the shaft's segment located in the window's heatmap
         (:attr:`vibalign.energy.NeedleEstimate.line_px`); ``None``: none found.

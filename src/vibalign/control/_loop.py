@@ -261,12 +261,17 @@ def _echo_view(cfg: RestoreConfig, echo_line, m: Measurement, batch, acq: Acquis
     out: dict[str, Any] = dict(line_px=None, echo=None, echo_contrast=None)
     if not cfg.uses_echo:
         return out
-    # a debiased lock-in heatmap can dip below 0 where there is no vibration
-    est = locate_needle(np.clip(np.asarray(m.heatmap, dtype=np.float64), 0.0, None), roi=cfg.roi)
-    acq.extra["echo_line_confidence"] = float(est.confidence)
-    if est.confidence > 0:
-        out["line_px"] = tuple(tuple(map(float, q)) for q in est.line_px)
-        acq.extra["line_px"] = [list(q) for q in out["line_px"]]
+    if cfg.region is not None:  # the measurement located the shaft for its region
+        conf, line = m.line_confidence, m.line_px
+    else:  # a debiased lock-in heatmap can dip below 0 where there is no vibration
+        heat = np.clip(np.asarray(m.heatmap, dtype=np.float64), 0.0, None)
+        est = locate_needle(heat, roi=cfg.roi)
+        conf = est.confidence
+        line = tuple(tuple(map(float, q)) for q in est.line_px) if conf > 0 else None
+    acq.extra["echo_line_confidence"] = float(conf)
+    if line is not None:
+        out["line_px"] = line
+        acq.extra["line_px"] = [list(q) for q in line]
     if echo_line is not None:
         e = needle_echo(
             batch.frames, echo_line, half_width_px=cfg.echo_half_width_mm / cfg.pixel_mm

@@ -227,6 +227,7 @@ class Measurement:
     stderr: float = math.nan
     region: np.ndarray | None = field(default=None, repr=False)
     line_confidence: float = math.nan
+    line_px: tuple[tuple[float, float], tuple[float, float]] | None = None
 
     def has_signal(self, snr: float) -> bool:
         """False when E_avg is within ``snr`` times a finite noise floor."""
@@ -274,9 +275,10 @@ def shaft_region(heatmap: np.ndarray, settings: MeasureSettings) -> np.ndarray |
 
 
 def _region_and_confidence(heatmap, settings: MeasureSettings):
-    """``(mask, line confidence)`` of :func:`shaft_region` (``(None, nan)``: no region)."""
+    """``(mask, line confidence, segment)`` of :func:`shaft_region` (``(None, nan,
+    None)``: no region; the segment ``None`` too where no line was found)."""
     if settings.region is None:
-        return None, math.nan
+        return None, math.nan, None
     heat = np.asarray(heatmap, dtype=np.float64)
     est = locate_needle(heat, roi=settings.roi)
     mask = est.region_mask(heat.shape, half_width_px=settings.region_px)
@@ -285,7 +287,8 @@ def _region_and_confidence(heatmap, settings: MeasureSettings):
         inside = np.zeros_like(mask)
         inside[r : r + h, c : c + w] = True
         mask &= inside
-    return mask, float(est.confidence)
+    line = tuple(tuple(map(float, q)) for q in est.line_px) if est.confidence > 0 else None
+    return mask, float(est.confidence), line
 
 
 def _energy(heatmap: np.ndarray, settings: MeasureSettings, mask=None) -> float:
@@ -321,7 +324,7 @@ def measure(
         raise InputError("measure: batch must be a FrameBatch (frames and fs)")
     fs = float(batch.fs)
     heat, f_vib, stderr = _heatmap(batch, fs, settings, reference)
-    mask, line_conf = _region_and_confidence(heat, settings)
+    mask, line_conf, line = _region_and_confidence(heat, settings)
     if mask is not None:
         stderr = math.nan  # the estimate's standard error is of the whole image's mean
     floor = math.nan
@@ -336,7 +339,7 @@ def measure(
         )
     energy = _energy(heat, settings, mask)
     return Measurement(
-        heat, energy, floor, settings, fs, len(batch), f_vib, stderr, mask, line_conf
+        heat, energy, floor, settings, fs, len(batch), f_vib, stderr, mask, line_conf, line
     )
 
 
@@ -355,11 +358,11 @@ def measure_heatmap(
         Frames the heatmap spans.
     """
     heat = np.asarray(heatmap)
-    mask, line_conf = _region_and_confidence(heat, settings)
+    mask, line_conf, line = _region_and_confidence(heat, settings)
     energy = _energy(heat, settings, mask)
     return Measurement(
         heat, energy, math.nan, settings, float(fs), int(n_frames), region=mask,
-        line_confidence=line_conf,
+        line_confidence=line_conf, line_px=line,
     )  # fmt: skip
 
 
