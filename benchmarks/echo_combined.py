@@ -70,6 +70,9 @@ def sweep(spec: dict) -> dict:
         "ends_peak_deg": _peak(outer),
         "whole_span": float(np.ptp(whole)),
         "ends_span": float(np.ptp(outer)),
+        "grid_deg": GRID.tolist(),
+        "whole": whole.tolist(),
+        "ends": outer.tolist(),
     }
 
 

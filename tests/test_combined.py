@@ -238,9 +238,12 @@ def test_combined_restore_on_drawn_small_worlds_brings_the_translation_back():
         w = sim_world(seed=int(rng.integers(1, 10**6)), preset="small",
                       insertion_angle_deg=float(rng.uniform(25, 45)))  # fmt: skip
         w.sim.misalign(offset_mm=d, rotation_deg=th)
-        s = restore(w.robot, w.source, w.vibrator, _small_config(w), keep_frames=False,
+        cfg = _small_config(w)
+        s = restore(w.robot, w.source, w.vibrator, cfg, keep_frames=False,
                     **w.restore_kwargs())  # fmt: skip
-        assert s.status in ("converged", "budget") and len(s) <= 16
+        # the budget, the final check and a longer last move; the echo's windows after it
+        most = cfg.combined_positions + 2 + (3 + 2 * cfg.echo_shifts) * cfg.uses_echo
+        assert s.status in ("converged", "budget") and len(s) <= most
         t = w.truth()
         ok_mm += abs(t["offset_mm"]) < 0.35
         better_deg += abs(t["rotation_deg"]) < max(abs(th), 2.0)

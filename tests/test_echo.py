@@ -169,15 +169,14 @@ def test_without_a_pixel_size_the_run_goes_without_the_echo_and_says_so():
     assert not any(a.state == "echo" for a in s.acquisitions)
 
 
-@pytest.mark.parametrize(
-    "kwargs", [{"axis": "both"}, {"strategy": "paper"}, {"strategy": "refine"}]
-)
-def test_echo_refine_applies_to_one_axis_under_flank_and_model_only(kwargs):
+@pytest.mark.parametrize("kwargs", [{"strategy": "paper"}, {"strategy": "refine"}])
+def test_echo_refine_applies_under_flank_and_model_and_to_axis_both(kwargs):
     cfg = RestoreConfig(echo_refine=True, **kwargs)
     assert not cfg.uses_echo
     assert RestoreConfig(echo_refine=True, strategy="model").uses_echo
     assert not RestoreConfig(echo_refine=False).uses_echo
     assert RestoreConfig().uses_echo and RestoreConfig(axis="rotation").uses_echo  # defaults
+    assert RestoreConfig(axis="both", echo_refine=True).uses_echo  # its own stage
 
 
 def test_the_literal_algorithm_never_reads_the_echo():

@@ -118,9 +118,9 @@ EchoOption = Annotated[
     bool | None,
     typer.Option(
         "--echo/--no-echo",
-        help="One axis, strategies flank and model: read the needle's own B-mode echo about "
-        "the energy's estimate and end at its peak (RestoreConfig.echo_refine; left out: "
-        "the configuration's setting).",
+        help="Read the needle's own B-mode echo about the energy's estimate and end at its "
+        "peak (one axis, strategies flank and model; axis both: turned about the shaft's "
+        "middle) (RestoreConfig.echo_refine; left out: the configuration's setting).",
     ),
 ]
 

@@ -555,6 +555,7 @@ def register(app: typer.Typer) -> None:
         ] = None,
         metric: BenchMetricOption = "paper",
         region: RegionOption = None,
+        echo: EchoOption = None,
         sim_kernels: SimKernelsOption = None,
         sim_device: SimDeviceOption = None,
     ) -> None:
@@ -574,6 +575,7 @@ def register(app: typer.Typer) -> None:
             scheduler=scheduler,
             metric=metric,
             region=region,
+            echo=echo,
         )
         keys = ("translation", "rotation", "positions_mean", "trials", "baselines")
         summary = {k: result[k] for k in keys}

@@ -542,13 +542,15 @@ def run_combined_benchmark(
     scheduler: str | None = None,
     metric: str = "paper",
     region: str | None = None,
+    echo: bool | None = None,
 ) -> dict[str, Any]:
     """``vibalign benchmark combined``: restore drawn combined offsets with axis "both"
     and, on the same trials, the baselines (sequential translation-then-rotation with
     the single-axis controller; alternating coordinate search).  ``metric`` and
     ``region`` choose the measurement of every window, calibrations included
     (``RestoreConfig.metric``: paper, tracked, lockin, tapered; ``.region``: None or
-    shaft).
+    shaft); ``echo`` whether every method reads the needle's echo
+    (``RestoreConfig.echo_refine``; None: each configuration's default).
 
     Returns
     -------
@@ -563,6 +565,9 @@ def run_combined_benchmark(
     t0 = time.perf_counter()
     refs = combined_configs(preset=preset, metric=metric, region=region)
     configs = {k: v["config"] for k, v in refs.items()}
+    if echo is not None:
+        configs = {k: RestoreConfig.from_dict(c).replace(echo_refine=echo).to_dict()
+                   for k, c in configs.items()}  # fmt: skip
     specs = combined_specs(trials, seed=seed, preset=preset)
     methods = COMBINED_METHODS if baselines else ("combined",)
     tasks = [(s, {"method": m, "configs": configs}) for m in methods for s in specs]
@@ -580,6 +585,7 @@ def run_combined_benchmark(
         "seed": seed,
         "metric": metric,
         "region": region,
+        "echo": {k: c.get("echo_refine") for k, c in configs.items()},
         "simulated": True,
         "rows": rows,
         "configs": configs,

@@ -50,7 +50,17 @@ The decision
    ``rotation_tolerance`` (deg) ("converged"; with ``shaft_tolerance``, also when the
    imaged shaft's two ends are that close to the plane, :func:`shaft_sd`) or when the
    next window would overrun ``combined_positions`` ("budget"), and goes to the
-   estimate.
+   estimate;
+4. with ``echo_refine`` (on by default), instead of ending there it reads the needle's
+   own B-mode echo (:func:`vibalign.energy.needle_echo`, in the band about the shaft
+   located in the most energetic window) in three windows turned by
+   ``-+echo_rotation_step`` about the middle of the imaged shaft (:func:`echo_targets`),
+   and ends at the vertex of the parabola through them, turned about that middle; an
+   end the brightest moves the three (``echo_shifts``), and a flat echo or a window
+   whose needle does not stand out ends at the model's estimate.  The energy's estimate
+   errs along the ridge (a turn about the shaft's middle), which is the turn the echo
+   resolves: near the plane the energy follows the tissue's speckle, the echo the
+   needle.
 
 Both fits take a Gaussian prior on the rotation about the start
 (``rotation_prior_sd``), which matters only along a flat ridge.
@@ -72,6 +82,7 @@ import numpy as np
 from .._errors import InputError
 from .._types import Axis
 from ._config import RestoreConfig, relative_to_drift
+from ._controller import parabolic_peak
 from ._estimator import WIDTH_BOUNDS, energy_sigma
 
 __all__ = [
@@ -81,6 +92,7 @@ __all__ = [
     "ProfileFit",
     "RidgeFit",
     "combined_step",
+    "echo_targets",
     "fit_profile",
     "fit_ridge",
     "initial_combined_state",
@@ -873,6 +885,13 @@ class CombinedObservation:
     profile : tuple of (x_mm, energy) pairs or None
         The heatmap's energy along the shaft (:func:`shaft_profile`); ``None``: not
         found (the window then enters the E_avg model only).
+    line_px : ((c0, r0), (c1, r1)) or None
+        Under ``echo_refine``: the shaft's segment located in this window's heatmap
+        (pixels), the band the echo stage reads if this window is the most energetic.
+    echo, echo_contrast : float or None
+        Under ``echo_refine``, in phase "echo": the needle's brightness in this window
+        within the band about :attr:`CombinedState.echo_line`
+        (:func:`vibalign.energy.needle_echo`), and how far it stands out.
     """
 
     energy: float
@@ -883,6 +902,9 @@ class CombinedObservation:
     elapsed_s: float | None = None
     shaft_mm: tuple[float, float] | None = None
     profile: tuple[tuple[float, float], ...] | None = None
+    line_px: tuple[tuple[float, float], tuple[float, float]] | None = None
+    echo: float | None = None
+    echo_contrast: float | None = None
 
 
 @dataclass(frozen=True)
@@ -916,6 +938,16 @@ class CombinedState:
     estimate: tuple[float, float] | None = None
     goal: tuple[float, float] | None = None
     status: str | None = None
+    # echo_refine: the most energetic window's located segment (and its E), the band the
+    # echo is read in once phase "echo" starts, the pose it is read about, the windows
+    # read (mm, deg, level), the shifts made, and the status the model's stage ended with
+    best_line: tuple[tuple[float, float], tuple[float, float]] | None = None
+    best_line_energy: float = -1.0
+    echo_line: tuple[tuple[float, float], tuple[float, float]] | None = None
+    echo_center: tuple[float, float] | None = None
+    echo_points: tuple[tuple[float, float, float], ...] = ()
+    echo_shifts: int = 0
+    echo_status: str | None = None
 
 
 def initial_combined_state(config: RestoreConfig) -> CombinedState:
@@ -1147,9 +1179,13 @@ def combined_step(
         floor_relative=cfg.floor_uncertainty,
     )
     shaft, shaft_e = state.shaft, state.shaft_energy
-    if o.shaft_mm is not None and o.energy > shaft_e:
+    if o.shaft_mm is not None and o.energy > shaft_e and state.phase != "echo":
         # the brightest window's shaft: the clearest band, the plane closest to the needle
+        # (kept through phase "echo", whose three windows turn about its middle)
         shaft, shaft_e = (float(o.shaft_mm[0]), float(o.shaft_mm[1])), float(o.energy)
+    line, line_e = state.best_line, state.best_line_energy
+    if o.line_px is not None and o.energy > line_e:
+        line, line_e = _clean_line(o.line_px), float(o.energy)
     st = dataclasses.replace(
         state,
         iteration=state.iteration + 1,
@@ -1159,25 +1195,41 @@ def combined_step(
         shaft=shaft,
         shaft_energy=shaft_e,
         signal_seen=state.signal_seen or _sees_signal(cfg, o),
+        best_line=line,
+        best_line_energy=line_e,
     )
 
-    def done(status: str, note: str, target=None):
+    def done(status: str, note: str, target=None, base=None):
+        base = st if base is None else base
         if target is not None:
             move = (target[0] - p[0], target[1] - p[1])
             if _windows(cfg, p, target) > 1:  # longer than one step: go there first
-                new = dataclasses.replace(st, phase="goal", goal=target, status=status)
+                new = dataclasses.replace(base, phase="goal", goal=target, status=status)
                 return new, CombinedCommand(*_towards(cfg, p, target), note=f"towards {note}")
             if _windows(cfg, p, target) == 0:
                 move = (0.0, 0.0)
         else:
             move = (0.0, 0.0)
-        new = dataclasses.replace(st, phase="done", status=status, goal=None)
+        new = dataclasses.replace(base, phase="done", status=status, goal=None)
         return new, CombinedCommand(move[0], move[1], done=True, status=status, note=note)
+
+    def finish(status: str, note: str, target):
+        """The model's stage ends at ``target``: go there, or read the echo about it."""
+        if cfg.uses_echo and st.best_line is not None and st.shaft is not None:
+            new = dataclasses.replace(
+                st, phase="echo", estimate=target, echo_line=st.best_line,
+                echo_center=target, echo_points=(), echo_shifts=0,
+                echo_status=status,
+            )  # fmt: skip
+            return _echo_next(new, p, done)
+        return done(status, note, target)
 
     if o.elapsed_s is not None and o.elapsed_s > cfg.max_wall_s:
         return done("max_wall_time", f"stopped after {cfg.max_wall_s:g} s (max_wall_s)")
     if state.phase == "goal" and state.goal is not None:
         return done(state.status or "converged", "to estimate", state.goal)
+    if state.phase == "echo":
+        return _echo_window(st, o, p, done)
     origin = st.origin
     design = _design(cfg, st.shaft)
     if st.iteration < len(design):
@@ -1191,7 +1243,7 @@ def combined_step(
     h = st.history
     best = max(h, key=lambda v: v[2])
     if fit is None:
-        return done("converged", "to best (no model fit)", (best[0], best[1]))
+        return finish("converged", "to best (no model fit)", (best[0], best[1]))
     c = _inside_travel(cfg, (fit.center_mm, fit.center_deg))
     st = dataclasses.replace(st, estimate=c)
     used = st.iteration
@@ -1211,12 +1263,12 @@ def combined_step(
     if not tight and cfg.shaft_tolerance is not None and st.shaft is not None:
         tight = z * max(shaft_sd(fit, st.shaft)) <= cfg.shaft_tolerance
     if tight and near <= 1.0:
-        return done("converged", "to estimate", c)
+        return finish("converged", "to estimate", c)
     if used >= cfg.max_iterations:
         return done("max_iterations", "to estimate", c)
     if near > 1.0:  # far from every window: go and look there
         if used + _windows(cfg, p, c) + 1 > cfg.combined_positions:
-            return done("budget", "to estimate", c)
+            return finish("budget", "to estimate", c)
         new = dataclasses.replace(st, phase="approach")
         return new, CombinedCommand(*_towards(cfg, p, c), note="approach")
     # near the estimate: the window that narrows both intervals most per window it costs
@@ -1242,6 +1294,97 @@ def combined_step(
         if gain > score:
             choice, score = x, gain
     if choice is None:
-        return done("budget", "to estimate", c)
+        return finish("budget", "to estimate", c)
     new = dataclasses.replace(st, phase="refine")
     return new, CombinedCommand(*_towards(cfg, p, choice), note="narrow")
+
+
+# -- the needle's echo (RestoreConfig.echo_refine) ---------------------------------------
+def _clean_line(line) -> tuple[tuple[float, float], tuple[float, float]]:
+    (c0, r0), (c1, r1) = line
+    return (float(c0), float(r0)), (float(c1), float(r1))
+
+
+def echo_targets(cfg: RestoreConfig, st: CombinedState) -> list[tuple[float, float]]:
+    """The three echo windows about :attr:`CombinedState.echo_center`, as (mm, deg) poses
+    inside the travel: turned by ``-echo_rotation_step``, 0 and ``+echo_rotation_step``
+    about the middle of the imaged shaft, so that the plane keeps crossing the shaft
+    where the model put it and only the shaft's ends move."""
+    cy, cr = st.echo_center
+    d = float(cfg.echo_rotation_step)
+    poses = []
+    for k in (-1, 0, 1):
+        ay, ar = _about_shaft(st.shaft, k * d)
+        poses.append(_inside_travel(cfg, (cy + ay, cr + ar)))
+    return poses
+
+
+def _echo_read(cfg: RestoreConfig, points, target):
+    """The echo window read closest to ``target`` (within ``flank_reuse`` of
+    ``echo_step`` in translation and of ``echo_rotation_step`` in rotation), as
+    ``(mm, deg, level)``, or None."""
+    dy, dr = float(cfg.echo_step), float(cfg.echo_rotation_step)
+    r = cfg.flank_reuse
+    near = [q for q in points
+            if abs(q[0] - target[0]) <= r * dy and abs(q[1] - target[1]) <= r * dr]  # fmt: skip
+    if not near:
+        return None
+    return min(near, key=lambda q: math.hypot((q[0] - target[0]) / dy, (q[1] - target[1]) / dr))
+
+
+def _echo_gone(st: CombinedState, done, note: str):
+    """The echo cannot decide: end at the model's estimate, as without the echo."""
+    return done(st.echo_status or "converged", note, st.echo_center, st)
+
+
+def _echo_next(st: CombinedState, p, done):
+    """Go to the nearest echo window not read yet, or decide from the three: the vertex
+    of the parabola through them in grey levels (a log-compressed Gaussian echo), turned
+    about the shaft's middle; an end the brightest moves the three (``echo_shifts``)."""
+    cfg = st.config
+    targets = echo_targets(cfg, st)
+    read = [_echo_read(cfg, st.echo_points, t) for t in targets]
+    missing = [t for t, q in zip(targets, read, strict=True) if q is None]
+    if missing:
+        if st.iteration >= cfg.max_iterations:
+            return done("max_iterations", "to estimate", st.echo_center, st)
+        t = min(missing, key=lambda t: abs(t[1] - p[1]))
+        return st, CombinedCommand(*_towards(cfg, p, t), note="echo")
+    xs = [q[1] for q in read]
+    ys = [q[2] for q in read]
+    if len(set(xs)) < 3:  # squeezed by the travel limit
+        return _echo_gone(st, done, "to estimate")
+    if max(ys) - min(ys) < cfg.echo_min_span:  # flat: it tells nothing
+        return _echo_gone(st, done, "to estimate (flat echo)")
+    if ys[1] >= ys[0] and ys[1] >= ys[2]:
+        v = min(max(parabolic_peak(xs, ys, log=False), xs[0]), xs[2])
+        note = "to echo peak"
+    elif st.echo_shifts < cfg.echo_shifts:  # the echo rises beyond an end: move the three
+        end = read[0] if ys[0] > ys[2] else read[2]
+        moved = dataclasses.replace(
+            st, echo_center=(end[0], end[1]), echo_shifts=st.echo_shifts + 1
+        )
+        return _echo_next(moved, p, done)
+    else:
+        v = xs[0] if ys[0] > ys[2] else xs[2]
+        note = "to echo best"
+    cy, cr = st.echo_center
+    ay, ar = _about_shaft(st.shaft, v - cr)
+    return done(st.echo_status or "converged", note, _inside_travel(cfg, (cy + ay, cr + ar)), st)
+
+
+def _echo_window(st: CombinedState, o: CombinedObservation, p, done):
+    """Phase "echo": take the window's echo, then the next window or the decision.  A
+    window whose needle does not stand out of the tissue beside it
+    (``echo_min_contrast``) ends the run at the model's estimate."""
+    cfg = st.config
+    ok = (
+        o.echo is not None
+        and math.isfinite(o.echo)
+        and o.echo_contrast is not None
+        and o.echo_contrast >= cfg.echo_min_contrast
+    )
+    if not ok:
+        return _echo_gone(st, done, "to estimate (no echo)")
+    new = dataclasses.replace(st, echo_points=(*st.echo_points, (p[0], p[1], float(o.echo))))
+    return _echo_next(new, p, done)

@@ -51,7 +51,7 @@ _AXIS_DEFAULTS: dict[Axis, dict[str, float]] = {
         "flank": 1.5,
         "peak_tolerance": 0.25,
         "echo_step": 0.4,
-        "echo_refine": False,
+        "echo_refine": True,
     },
 }
 
@@ -278,7 +278,7 @@ class RestoreConfig(Settings):
         Axis "both": budget of windows, the final check included; when the next window
         would overrun it the probe goes to the estimate and the run ends with status
         ``"budget"`` (when the estimate moves on the way, the final move can cost one
-        window more).
+        window more).  The echo's windows (``echo_refine``) come after it.
     shaft_tolerance : float or None
         Axis "both": the run also converges when the half-width of the interval of the
         imaged shaft's distance from the image plane, at both of its ends, is below this
@@ -341,9 +341,15 @@ class RestoreConfig(Settings):
         along the shaft, per lateral bin) or ``"ridge"`` (E_avg only, with the shaft's
         extent as the lever arm).
     echo_refine : bool
-        Left out: true for translation and rotation, false for axis "both" (measured,
-        docs/results.md, "The needle's echo").  Strategies "flank" and "model", one axis
-        (the others ignore it): where the energy converges, take three
+        Left out: true (measured, docs/results.md, "The needle's echo" and "Axis both
+        with the needle's echo"; false gives the runs of before, window for window).  Axis
+        "both": where the model's stage ends, three windows turned by
+        ``-echo_rotation_step``, 0 and ``+echo_rotation_step`` about the middle of the
+        imaged shaft (the plane keeps crossing the shaft there, only its ends move),
+        and the run ends at the vertex of their echo, turned about that middle: up to
+        ``3 + 2 * echo_shifts`` windows beyond ``combined_positions``.  Strategies
+        "flank" and "model", one axis ("paper" and "refine" ignore it): where the
+        energy converges, take three
         windows at ``-echo_step``, 0 and ``+echo_step`` about its estimate and go to the
         vertex of the needle's own B-mode brightness there
         (:func:`~vibalign.energy.needle_echo`, in a band of ``echo_half_width_mm``
@@ -357,6 +363,10 @@ class RestoreConfig(Settings):
     echo_step : float
         Spacing of the three echo windows (mm or deg; left out: 0.4 mm, 2 deg, about
         the echo's own width: closer windows see the curvature of its bumps).
+    echo_rotation_step : float
+        Axis "both": spacing (deg) of the three echo windows turned about the shaft's
+        middle (2.0, as the one-axis rotation's ``echo_step``; 1.25 and 3.0 measured no
+        better on the tuning draws, docs/results.md).
     echo_half_width_mm : float
         Half width (mm) of the band the echo is read in: the located line's error and
         the shaft's radius.
@@ -452,6 +462,7 @@ class RestoreConfig(Settings):
     combined_model: Literal["profile", "ridge"] = "profile"
     echo_refine: Annotated[bool | None, _axis_default("echo_refine")] = None
     echo_step: Annotated[_Positive | None, _axis_default("echo_step")] = None
+    echo_rotation_step: _Positive = 2.0
     echo_half_width_mm: _Positive = 1.5
     echo_min_contrast: _NonNegative = 2.0
     echo_min_span: _NonNegative = 1.0
@@ -523,8 +534,8 @@ class RestoreConfig(Settings):
         """Whether the run reads the needle's echo: ``echo_refine`` on one axis under
         strategy "flank" or "model" (the literal Algorithm 1, "refine" and axis "both"
         do not)."""
-        return (
-            self.echo_refine and self.axis is not Axis.BOTH and self.strategy in ("flank", "model")
+        return bool(self.echo_refine) and (
+            self.axis is Axis.BOTH or self.strategy in ("flank", "model")
         )
 
     @property

@@ -306,6 +306,23 @@ class _CombinedControlled(_Controlled):
     def position(self, pose: Pose) -> float:
         return axis_position(pose, self.start_pose, Axis.TRANSLATION)
 
+    def _echo(self, est, batch, acq: Acquisition) -> dict:
+        """Under ``echo_refine``: this window's located segment, and (in phase "echo")
+        the needle's echo in the controller's band; recorded in ``acq.extra``."""
+        cfg = self.config
+        out: dict[str, Any] = dict(line_px=None, echo=None, echo_contrast=None)
+        if not cfg.uses_echo:
+            return out
+        if est is not None and est.line_px is not None:
+            out["line_px"] = tuple(tuple(map(float, q)) for q in est.line_px)
+            acq.extra["line_px"] = [list(q) for q in out["line_px"]]
+        if self.state.echo_line is not None and self.state.phase == "echo":
+            half = cfg.echo_half_width_mm / cfg.pixel_mm
+            e = needle_echo(batch.frames, self.state.echo_line, half_width_px=half)
+            out["echo"], out["echo_contrast"] = float(e.level), float(e.contrast)
+            acq.extra["echo"], acq.extra["echo_contrast"] = out["echo"], out["echo_contrast"]
+        return out
+
     def decide(self, acq: Acquisition, m: Measurement, batch) -> _Outcome | None:
         if self.pending is not None:
             self.command = None
@@ -325,6 +342,7 @@ class _CombinedControlled(_Controlled):
         acq.extra.update(
             spread=spread, elapsed_s=elapsed, position_deg=deg, shaft_mm=shaft, profile=profile
         )
+        echo = self._echo(est, batch, acq)
         self.state, command = combined_step(
             self.state,
             CombinedObservation(
@@ -336,6 +354,7 @@ class _CombinedControlled(_Controlled):
                 elapsed_s=elapsed,
                 shaft_mm=None if shaft is None else (shaft[0], shaft[1]),
                 profile=None if profile is None else tuple(map(tuple, profile)),
+                **echo,
             ),
         )
         self.command = command

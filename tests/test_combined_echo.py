@@ -1,0 +1,131 @@
+"""Axis "both" with the needle's echo (``echo_refine``): after the model's estimate, three
+windows turned about the imaged shaft's middle and the vertex of their echo."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from vibalign.control import RestoreConfig, replay_session, restore
+from vibalign.control._combined import (
+    CombinedObservation,
+    combined_step,
+    echo_targets,
+    initial_combined_state,
+    ridge_energy,
+)
+from vibalign.hardware._worlds import sim_world
+
+SHAFT = (-18.0, 4.0)
+LINE = ((40.0, 30.0), (160.0, 110.0))  # any segment: the step only keeps it for the loop
+
+
+def _config(**kw) -> RestoreConfig:
+    return RestoreConfig(axis="both", width=1.4, floor_fraction=0.15, pixel_mm=0.16, **kw)
+
+
+def _drive(cfg, cy, cr, echo, *, seed=0, contrast=5.0):
+    """The pure step in a loop on a model energy landscape centred at ``(cy, cr)``, each
+    window's echo ``echo(mm, deg)``; returns the final pose, the phases and the poses."""
+    rng = np.random.default_rng(seed)
+    state, p, cmd = initial_combined_state(cfg), (0.0, 0.0), None
+    phases, poses = [], []
+    for _ in range(cfg.combined_positions + 12):
+        e = ridge_energy(p[0], p[1], floor=40.0, amplitude=260.0, center_mm=cy,
+                         center_deg=cr, width=1.4, shaft=SHAFT)  # fmt: skip
+        obs = CombinedObservation(
+            float(e) * (1 + 0.01 * rng.standard_normal()), p[0], p[1], noise_floor=2.0,
+            shaft_mm=SHAFT, line_px=LINE, echo=echo(*p), echo_contrast=contrast,
+        )  # fmt: skip
+        phases.append(state.phase)
+        poses.append(p)
+        state, cmd = combined_step(state, obs)
+        assert abs(cmd.move_mm) <= cfg.limits.max_step_mm + 1e-9
+        assert abs(cmd.move_deg) <= cfg.limits.max_step_deg + 1e-9
+        p = (p[0] + cmd.move_mm, p[1] + cmd.move_deg)
+        if cmd.done:
+            break
+    assert cmd.done
+    return p, phases, poses, state
+
+
+def test_the_echo_takes_the_rotation_past_the_energys_bias_at_least_18_of_20():
+    """Drawn landscapes whose echo peaks 0.6-1.5 deg from the energy's peak (the energy
+    near the plane follows the tissue's speckle): with the echo 18 of 20 end within
+    0.3 deg of the echo's peak, without it at most 5."""
+    rng = np.random.default_rng(2026)
+    with_echo = without = 0
+    for k in range(20):
+        cy, cr = rng.uniform(-2.5, 2.5), rng.uniform(-10, 10)
+        peak = cr + rng.choice((-1, 1)) * rng.uniform(0.6, 1.5)
+        noise = np.random.default_rng(k)
+
+        def echo(mm, deg, peak=peak, noise=noise):
+            return 200.0 - 1.5 * (deg - peak) ** 2 + 0.2 * noise.standard_normal()
+
+        on, *_ = _drive(_config(echo_refine=True), cy, cr, echo, seed=k)
+        off, *_ = _drive(_config(echo_refine=False), cy, cr, echo, seed=k)
+        with_echo += abs(on[1] - peak) <= 0.3
+        without += abs(off[1] - peak) <= 0.3
+    assert with_echo >= 18 and without <= 5
+
+
+def test_the_echo_windows_turn_about_the_shafts_middle():
+    cfg = _config(echo_refine=True)
+    p, phases, poses, state = _drive(cfg, 0.8, -4.0, lambda mm, deg: 200.0 - (deg + 3.0) ** 2)
+    assert "echo" in phases
+    mid = 0.5 * (SHAFT[0] + SHAFT[1])
+    (cy, cr) = state.estimate
+    read = [q for q, ph in zip(poses, phases, strict=True) if ph == "echo"]
+    for y, r in echo_targets(cfg, state):
+        assert min(math.hypot(y - a, r - b) for a, b in read) < 1e-6  # each window was read
+        # the elevation move that keeps the shaft's middle where the plane crosses it
+        assert y - state.echo_center[0] == pytest.approx(
+            -mid * math.sin(math.radians(r - state.echo_center[1])), abs=1e-9
+        )
+    # the end is the vertex's turn about the middle, from where the model put the probe
+    assert p[0] - cy == pytest.approx(-mid * math.sin(math.radians(p[1] - cr)), abs=0.2)
+
+
+@pytest.mark.parametrize(
+    ("echo", "contrast"),
+    [(lambda mm, deg: 180.0, 5.0), (lambda mm, deg: 200.0 - (deg - 1.0) ** 2, 0.5)],
+    ids=["flat", "no contrast"],
+)
+def test_a_flat_or_unseen_echo_ends_at_the_models_estimate(echo, contrast):
+    cfg = _config(echo_refine=False)
+    plain, *_ = _drive(cfg, -1.0, 6.0, echo, seed=3)
+    final, phases, _, state = _drive(
+        cfg.replace(echo_refine=True), -1.0, 6.0, echo, seed=3, contrast=contrast
+    )
+    assert "echo" in phases and state.status in ("converged", "budget")
+    # (the run without the echo does not take a last move under half a min_step)
+    assert final[0] == pytest.approx(plain[0], abs=0.5 * cfg.min_step + 1e-9)
+    assert final[1] == pytest.approx(plain[1], abs=0.5 * cfg.min_step_deg + 1e-9)
+
+
+def test_echo_refine_for_axis_both():
+    assert _config(echo_refine=True).uses_echo
+    assert not _config(echo_refine=False).uses_echo
+    with pytest.raises(ValueError, match="echo_rotation_step"):
+        _config(echo_rotation_step=0.0)
+
+
+def test_the_combined_echo_is_read_in_the_simulator_and_replayed(tmp_path):
+    from vibalign.session import H5SessionWriter
+
+    w = sim_world(seed=3, preset="small")
+    w.sim.misalign(offset_mm=1.2, rotation_deg=-6.0)
+    path = tmp_path / "both_echo.h5"
+    cfg = RestoreConfig(axis="both", width=1.4, floor_fraction=0.2,
+                        pixel_mm=w.sim.imaging.pixel_mm[1], echo_refine=True)  # fmt: skip
+    s = restore(w.robot, w.source, w.vibrator, cfg, sinks=[H5SessionWriter(path, fsync=False)],
+                **w.restore_kwargs())  # fmt: skip
+    assert s.status in ("converged", "budget")
+    echoes = [a for a in s.acquisitions if "echo" in a.extra]
+    assert len(echoes) >= 3 and all(a.state == "echo" for a in echoes)
+    assert all(a.extra["echo_contrast"] > 2.0 for a in echoes)
+    rep = replay_session(path)
+    assert rep.energies_match and rep.decisions_match
