@@ -26,7 +26,7 @@ def _config(**kw) -> RestoreConfig:
     return RestoreConfig(axis="both", width=1.4, floor_fraction=0.15, pixel_mm=0.16, **kw)
 
 
-def _drive(cfg, cy, cr, echo, *, seed=0, contrast=5.0):
+def _drive(cfg, cy, cr, echo, *, seed=0, contrast=5.0, echo_sd=None):
     """The pure step in a loop on a model energy landscape centred at ``(cy, cr)``, each
     window's echo ``echo(mm, deg)``; returns the final pose, the phases and the poses."""
     rng = np.random.default_rng(seed)
@@ -38,6 +38,7 @@ def _drive(cfg, cy, cr, echo, *, seed=0, contrast=5.0):
         obs = CombinedObservation(
             float(e) * (1 + 0.01 * rng.standard_normal()), p[0], p[1], noise_floor=2.0,
             shaft_mm=SHAFT, line_px=LINE, echo=echo(*p), echo_contrast=contrast,
+            echo_sd=echo_sd,
         )  # fmt: skip
         phases.append(state.phase)
         poses.append(p)
@@ -129,3 +130,24 @@ def test_the_combined_echo_is_read_in_the_simulator_and_replayed(tmp_path):
     assert all(a.extra["echo_contrast"] > 2.0 for a in echoes)
     rep = replay_session(path)
     assert rep.energies_match and rep.decisions_match
+
+
+def test_an_echo_noisier_than_its_turn_ends_at_the_models_estimate():
+    """A level that moves by more than the triple tells (tissue motion): the vertex's
+    standard error exceeds ``echo_rotation_max_sd``, so the run ends where the model put
+    it; with the check off it goes to the (noisy) vertex."""
+    cfg = _config(echo_refine=False)
+
+    def echo(mm, deg):
+        return 200.0 - 0.3 * (deg - 4.0) ** 2  # a shallow echo: 1.2 grey levels over 2 deg
+
+    plain, *_ = _drive(cfg, 0.5, 3.0, echo, seed=4)
+    noisy, phases, *_ = _drive(cfg.replace(echo_refine=True), 0.5, 3.0, echo, seed=4,
+                               echo_sd=1.0)  # fmt: skip
+    assert "echo" in phases
+    assert noisy[1] == pytest.approx(plain[1], abs=0.5 * cfg.min_step_deg + 1e-9)
+    quiet, *_ = _drive(cfg.replace(echo_refine=True), 0.5, 3.0, echo, seed=4, echo_sd=0.01)
+    assert abs(quiet[1] - 4.0) < abs(plain[1] - 4.0)  # a quiet echo is followed
+    unchecked, *_ = _drive(cfg.replace(echo_refine=True, echo_rotation_max_sd=None), 0.5, 3.0,
+                           echo, seed=4, echo_sd=1.0)  # fmt: skip
+    assert unchecked[1] != pytest.approx(plain[1], abs=0.5 * cfg.min_step_deg)

@@ -42,6 +42,16 @@ def test_a_bright_line_stands_out_and_no_line_does_not():
     assert levels[0] < levels[1] < levels[2]
 
 
+def test_the_echo_level_sd_is_half_the_difference_of_the_window_halves():
+    still = np.repeat(_frames(60.0, t=1), 8, axis=0)  # the same frame eight times
+    assert needle_echo(still, LINE, half_width_px=3.0).level_sd == 0.0
+    moved = still.astype(float)
+    moved[4:] += 6.0  # the second half six grey levels brighter (tissue moved)
+    e = needle_echo(moved, LINE, half_width_px=3.0)
+    assert e.level_sd == pytest.approx(3.0, abs=1e-9)
+    assert math.isnan(needle_echo(still[:1], LINE, half_width_px=3.0).level_sd)
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [

@@ -888,10 +888,11 @@ class CombinedObservation:
     line_px : ((c0, r0), (c1, r1)) or None
         Under ``echo_refine``: the shaft's segment located in this window's heatmap
         (pixels), the band the echo stage reads if this window is the most energetic.
-    echo, echo_contrast : float or None
+    echo, echo_contrast, echo_sd : float or None
         Under ``echo_refine``, in phase "echo": the needle's brightness in this window
         within the band about :attr:`CombinedState.echo_line`
-        (:func:`vibalign.energy.needle_echo`), and how far it stands out.
+        (:func:`vibalign.energy.needle_echo`), how far it stands out, and its own
+        uncertainty (:attr:`~vibalign.energy.NeedleEcho.level_sd`; None: not known).
     """
 
     energy: float
@@ -905,6 +906,7 @@ class CombinedObservation:
     line_px: tuple[tuple[float, float], tuple[float, float]] | None = None
     echo: float | None = None
     echo_contrast: float | None = None
+    echo_sd: float | None = None
 
 
 @dataclass(frozen=True)
@@ -940,12 +942,12 @@ class CombinedState:
     status: str | None = None
     # echo_refine: the most energetic window's located segment (and its E), the band the
     # echo is read in once phase "echo" starts, the pose it is read about, the windows
-    # read (mm, deg, level), the shifts made, and the status the model's stage ended with
+    # read (mm, deg, level, level sd), the shifts made, and the model stage's status
     best_line: tuple[tuple[float, float], tuple[float, float]] | None = None
     best_line_energy: float = -1.0
     echo_line: tuple[tuple[float, float], tuple[float, float]] | None = None
     echo_center: tuple[float, float] | None = None
-    echo_points: tuple[tuple[float, float, float], ...] = ()
+    echo_points: tuple[tuple[float, float, float, float], ...] = ()
     echo_shifts: int = 0
     echo_status: str | None = None
 
@@ -1332,6 +1334,25 @@ def _echo_read(cfg: RestoreConfig, points, target):
     return min(near, key=lambda q: math.hypot((q[0] - target[0]) / dy, (q[1] - target[1]) / dr))
 
 
+def _vertex_sd(xs, ys, sds) -> float:
+    """Standard error (deg) of the parabola's vertex through the three echo levels, from
+    each level's own uncertainty (first-order propagation)."""
+    v0 = parabolic_peak(xs, ys, log=False)
+    var = 0.0
+    for i, sd in enumerate(sds):
+        h = 1e-3
+        bumped = list(ys)
+        bumped[i] += h
+        var += ((parabolic_peak(xs, bumped, log=False) - v0) / h * sd) ** 2
+    return math.sqrt(var)
+
+
+def _brighter(ys, sds, z: float) -> bool:
+    """Whether the brighter end exceeds the middle by more than ``z`` of their noise."""
+    i = 0 if ys[0] > ys[2] else 2
+    return ys[i] - ys[1] > z * math.hypot(sds[i], sds[1])
+
+
 def _echo_gone(st: CombinedState, done, note: str):
     """The echo cannot decide: end at the model's estimate, as without the echo."""
     return done(st.echo_status or "converged", note, st.echo_center, st)
@@ -1352,13 +1373,20 @@ def _echo_next(st: CombinedState, p, done):
         return st, CombinedCommand(*_towards(cfg, p, t), note="echo")
     xs = [q[1] for q in read]
     ys = [q[2] for q in read]
+    sds = [q[3] for q in read]
     if len(set(xs)) < 3:  # squeezed by the travel limit
         return _echo_gone(st, done, "to estimate")
     if max(ys) - min(ys) < cfg.echo_min_span:  # flat: it tells nothing
         return _echo_gone(st, done, "to estimate (flat echo)")
+    limit = cfg.echo_rotation_max_sd
     if ys[1] >= ys[0] and ys[1] >= ys[2]:
         v = min(max(parabolic_peak(xs, ys, log=False), xs[0]), xs[2])
+        if limit is not None and _vertex_sd(xs, ys, sds) > limit:
+            return _echo_gone(st, done, "to estimate (noisy echo)")
         note = "to echo peak"
+    elif limit is not None and not _brighter(ys, sds, cfg.confidence_z):
+        # an end the brightest by less than the level's noise: no direction to move in
+        return _echo_gone(st, done, "to estimate (noisy echo)")
     elif st.echo_shifts < cfg.echo_shifts:  # the echo rises beyond an end: move the three
         end = read[0] if ys[0] > ys[2] else read[2]
         moved = dataclasses.replace(
@@ -1386,5 +1414,6 @@ def _echo_window(st: CombinedState, o: CombinedObservation, p, done):
     )
     if not ok:
         return _echo_gone(st, done, "to estimate (no echo)")
-    new = dataclasses.replace(st, echo_points=(*st.echo_points, (p[0], p[1], float(o.echo))))
+    sd = float(o.echo_sd) if o.echo_sd is not None and math.isfinite(o.echo_sd) else 0.0
+    new = dataclasses.replace(st, echo_points=(*st.echo_points, (p[0], p[1], float(o.echo), sd)))
     return _echo_next(new, p, done)

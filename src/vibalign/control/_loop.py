@@ -310,7 +310,7 @@ class _CombinedControlled(_Controlled):
         """Under ``echo_refine``: this window's located segment, and (in phase "echo")
         the needle's echo in the controller's band; recorded in ``acq.extra``."""
         cfg = self.config
-        out: dict[str, Any] = dict(line_px=None, echo=None, echo_contrast=None)
+        out: dict[str, Any] = dict(line_px=None, echo=None, echo_contrast=None, echo_sd=None)
         if not cfg.uses_echo:
             return out
         if est is not None and est.line_px is not None:
@@ -320,7 +320,9 @@ class _CombinedControlled(_Controlled):
             half = cfg.echo_half_width_mm / cfg.pixel_mm
             e = needle_echo(batch.frames, self.state.echo_line, half_width_px=half)
             out["echo"], out["echo_contrast"] = float(e.level), float(e.contrast)
-            acq.extra["echo"], acq.extra["echo_contrast"] = out["echo"], out["echo_contrast"]
+            out["echo_sd"] = float(e.level_sd)
+            acq.extra.update(echo=out["echo"], echo_contrast=out["echo_contrast"],
+                             echo_sd=out["echo_sd"])  # fmt: skip
         return out
 
     def decide(self, acq: Acquisition, m: Measurement, batch) -> _Outcome | None:

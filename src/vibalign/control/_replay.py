@@ -293,6 +293,7 @@ def _replay_combined(report: ReplayReport, cfg, energies, positions, states, rec
                 line_px=_line(ex.get("line_px")),
                 echo=num(ex.get("echo")),
                 echo_contrast=num(ex.get("echo_contrast")),
+                echo_sd=num(ex.get("echo_sd")),
             ),
         )
         recorded = [float(v) for v in ex.get("move_requested", (np.nan, np.nan))]

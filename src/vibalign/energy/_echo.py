@@ -81,11 +81,18 @@ class NeedleEcho:
     spread : float
         Robust standard deviation of the side bands' mean-frame grey levels
         (1.4826 median absolute deviation).
+    level_sd : float
+        The level's own uncertainty: half the difference between the levels of the
+        window's two halves (``nan`` for fewer than two frames).  Tissue motion within
+        the window (breathing, drift) moves it; in the simulator it is 0.03-0.05 grey
+        levels with every nuisance off and 0.2-1.0 under the realistic preset, close to
+        the level's window-to-window spread at a fixed pose (0.04-0.08 and 0.2-1.1).
     """
 
     level: float
     background: float
     spread: float
+    level_sd: float = math.nan
 
     @property
     def contrast(self) -> float:
@@ -141,11 +148,19 @@ def needle_echo(frames, line_px, *, half_width_px: float, quantile: float = 0.95
     rows = np.flatnonzero(band.any(axis=1) | side.any(axis=1))
     cols = np.flatnonzero(band.any(axis=0) | side.any(axis=0))
     box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
-    mean = x[(slice(None), *box)].mean(axis=0, dtype=np.float64)
-    level = float(np.quantile(mean[band[box]], q))
+    sub = x[(slice(None), *box)]
+    mean = sub.mean(axis=0, dtype=np.float64)
+    inside = band[box]
+    level = float(np.quantile(mean[inside], q))
+    level_sd = math.nan
+    if sub.shape[0] >= 2:
+        h = sub.shape[0] // 2
+        first = np.quantile(sub[:h].mean(axis=0, dtype=np.float64)[inside], q)
+        second = np.quantile(sub[h:].mean(axis=0, dtype=np.float64)[inside], q)
+        level_sd = 0.5 * abs(float(first) - float(second))
     bg = mean[side[box]]
     if bg.size < 8:
-        return NeedleEcho(level, math.nan, math.nan)
+        return NeedleEcho(level, math.nan, math.nan, level_sd)
     med = float(np.median(bg))
     spread = 1.4826 * float(np.median(np.abs(bg - med)))
-    return NeedleEcho(level, float(np.quantile(bg, q)), spread)
+    return NeedleEcho(level, float(np.quantile(bg, q)), spread, level_sd)
