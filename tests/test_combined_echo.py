@@ -148,6 +148,6 @@ def test_an_echo_noisier_than_its_turn_ends_at_the_models_estimate():
     assert noisy[1] == pytest.approx(plain[1], abs=0.5 * cfg.min_step_deg + 1e-9)
     quiet, *_ = _drive(cfg.replace(echo_refine=True), 0.5, 3.0, echo, seed=4, echo_sd=0.01)
     assert abs(quiet[1] - 4.0) < abs(plain[1] - 4.0)  # a quiet echo is followed
-    unchecked, *_ = _drive(cfg.replace(echo_refine=True, echo_rotation_max_sd=None), 0.5, 3.0,
+    unchecked, *_ = _drive(cfg.replace(echo_refine=True, echo_noise_check=False), 0.5, 3.0,
                            echo, seed=4, echo_sd=1.0)  # fmt: skip
     assert unchecked[1] != pytest.approx(plain[1], abs=0.5 * cfg.min_step_deg)

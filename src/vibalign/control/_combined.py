@@ -1378,7 +1378,7 @@ def _echo_next(st: CombinedState, p, done):
         return _echo_gone(st, done, "to estimate")
     if max(ys) - min(ys) < cfg.echo_min_span:  # flat: it tells nothing
         return _echo_gone(st, done, "to estimate (flat echo)")
-    limit = cfg.echo_rotation_max_sd
+    limit = cfg.echo_rotation_max_sd if cfg.echo_noise_check else None
     if ys[1] >= ys[0] and ys[1] >= ys[2]:
         v = min(max(parabolic_peak(xs, ys, log=False), xs[0]), xs[2])
         if limit is not None and _vertex_sd(xs, ys, sds) > limit:

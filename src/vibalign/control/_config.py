@@ -367,14 +367,18 @@ class RestoreConfig(Settings):
         Axis "both": spacing (deg) of the three echo windows turned about the shaft's
         middle (2.0, as the one-axis rotation's ``echo_step``; 1.25 and 3.0 measured no
         better on the tuning draws, docs/results.md).
-    echo_rotation_max_sd : float or None
-        Axis "both": the largest standard error (deg) of the echo's vertex, propagated
-        from each window's :attr:`~vibalign.energy.NeedleEcho.level_sd`, that the run
-        ends at; a noisier triple, or an end brighter than the middle by less than
-        ``confidence_z`` of their noise (no direction to move in), ends at the model's
-        estimate.  Tissue motion moves the echo: under the realistic preset its level
-        varies 0.2-1.1 grey levels between windows at a fixed pose (0.04-0.08 with the
-        nuisances off), as much as a turn of a degree.  None: no check.
+    echo_noise_check : bool
+        Axis "both": check the echo against its own noise
+        (:attr:`~vibalign.energy.NeedleEcho.level_sd`, each window's): the turn's vertex,
+        its standard error propagated from the three windows, must be within
+        ``echo_rotation_max_sd``, and an end must exceed the middle by ``confidence_z``
+        of their noise before the three move; else the run ends at the model's estimate.
+        Tissue motion moves the echo: under the realistic preset its level varies
+        0.2-1.1 grey levels between windows at a fixed pose (0.04-0.08 with the
+        nuisances off), as much as a turn of a degree changes it.  (The one-axis
+        rotation measured no better with such a check: docs/results.md.)
+    echo_rotation_max_sd : float
+        Axis "both": that largest standard error of the turn (deg).
     echo_half_width_mm : float
         Half width (mm) of the band the echo is read in: the located line's error and
         the shaft's radius.
@@ -470,8 +474,9 @@ class RestoreConfig(Settings):
     combined_model: Literal["profile", "ridge"] = "profile"
     echo_refine: Annotated[bool | None, _axis_default("echo_refine")] = None
     echo_step: Annotated[_Positive | None, _axis_default("echo_step")] = None
+    echo_noise_check: bool = True
     echo_rotation_step: _Positive = 2.0
-    echo_rotation_max_sd: _Positive | None = 0.5
+    echo_rotation_max_sd: _Positive = 0.5
     echo_half_width_mm: _Positive = 1.5
     echo_min_contrast: _NonNegative = 2.0
     echo_min_span: _NonNegative = 1.0
