@@ -82,7 +82,7 @@ import numpy as np
 from .._errors import InputError
 from .._types import Axis
 from ._config import RestoreConfig, relative_to_drift
-from ._controller import parabolic_peak
+from ._controller import _clean_line, parabolic_peak
 from ._estimator import WIDTH_BOUNDS, energy_sigma
 
 __all__ = [
@@ -1186,8 +1186,9 @@ def combined_step(
         # (kept through phase "echo", whose three windows turn about its middle)
         shaft, shaft_e = (float(o.shaft_mm[0]), float(o.shaft_mm[1])), float(o.energy)
     line, line_e = state.best_line, state.best_line_energy
-    if o.line_px is not None and o.energy > line_e:
-        line, line_e = _clean_line(o.line_px), float(o.energy)
+    seen = _clean_line(o.line_px)  # the one-axis step's check: None for none or a bad one
+    if seen is not None and o.energy > line_e:
+        line, line_e = seen, float(o.energy)
     st = dataclasses.replace(
         state,
         iteration=state.iteration + 1,
@@ -1302,11 +1303,6 @@ def combined_step(
 
 
 # -- the needle's echo (RestoreConfig.echo_refine) ---------------------------------------
-def _clean_line(line) -> tuple[tuple[float, float], tuple[float, float]]:
-    (c0, r0), (c1, r1) = line
-    return (float(c0), float(r0)), (float(c1), float(r1))
-
-
 def echo_targets(cfg: RestoreConfig, st: CombinedState) -> list[tuple[float, float]]:
     """The three echo windows about :attr:`CombinedState.echo_center`, as (mm, deg) poses
     inside the travel: turned by ``-echo_rotation_step``, 0 and ``+echo_rotation_step``
@@ -1324,7 +1320,7 @@ def echo_targets(cfg: RestoreConfig, st: CombinedState) -> list[tuple[float, flo
 def _echo_read(cfg: RestoreConfig, points, target):
     """The echo window read closest to ``target`` (within ``flank_reuse`` of
     ``echo_step`` in translation and of ``echo_rotation_step`` in rotation), as
-    ``(mm, deg, level)``, or None."""
+    ``(mm, deg, level, level sd)``, or None."""
     dy, dr = float(cfg.echo_step), float(cfg.echo_rotation_step)
     r = cfg.flank_reuse
     near = [q for q in points
@@ -1338,9 +1334,8 @@ def _vertex_sd(xs, ys, sds) -> float:
     """Standard error (deg) of the parabola's vertex through the three echo levels, from
     each level's own uncertainty (first-order propagation)."""
     v0 = parabolic_peak(xs, ys, log=False)
-    var = 0.0
+    var, h = 0.0, 1e-3  # h in grey levels: the vertex is smooth in them near the top
     for i, sd in enumerate(sds):
-        h = 1e-3
         bumped = list(ys)
         bumped[i] += h
         var += ((parabolic_peak(xs, bumped, log=False) - v0) / h * sd) ** 2

@@ -290,7 +290,7 @@ def _replay_combined(report: ReplayReport, cfg, energies, positions, states, rec
                 elapsed_s=num(ex.get("elapsed_s")),
                 shaft_mm=None if shaft is None else (float(shaft[0]), float(shaft[1])),
                 profile=None if not prof else tuple((float(x), float(e)) for x, e in prof),
-                line_px=_line(ex.get("line_px")),
+                line_px=ex.get("line_px"),
                 echo=num(ex.get("echo")),
                 echo_contrast=num(ex.get("echo_contrast")),
                 echo_sd=num(ex.get("echo_sd")),
@@ -309,14 +309,6 @@ def _replay_combined(report: ReplayReport, cfg, energies, positions, states, rec
         _compare(report, d)
         done = bool(command.done)
     report.decisions_match = not report.decision_differences
-
-
-def _line(v):
-    """A recorded segment ``[[c0, r0], [c1, r1]]`` as a tuple, or None."""
-    if not v:
-        return None
-    (c0, r0), (c1, r1) = v
-    return (float(c0), float(r0)), (float(c1), float(r1))
 
 
 def _observation(energy, position, extra) -> Observation:
