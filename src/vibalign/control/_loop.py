@@ -256,8 +256,8 @@ class _Controlled:
 def _echo_view(cfg: RestoreConfig, echo_line, m: Measurement, batch, acq: Acquisition) -> dict:
     """Under ``echo_refine``: the shaft's segment in this window's heatmap, and (in
     phase "echo") the needle's echo in the controller's band; recorded in
-    ``acq.extra`` (``line_px``, ``echo_line_confidence``, ``echo``, ``echo_contrast``)
-    so that a replay feeds the same observation back."""
+    ``acq.extra`` (``line_px``, ``echo_line_confidence``, ``echo``, ``echo_contrast``,
+    ``echo_sd``) so that a replay feeds the same observation back."""
     out: dict[str, Any] = dict(line_px=None, echo=None, echo_contrast=None)
     if not cfg.uses_echo:
         return out
@@ -273,12 +273,18 @@ def _echo_view(cfg: RestoreConfig, echo_line, m: Measurement, batch, acq: Acquis
         out["line_px"] = line
         acq.extra["line_px"] = [list(q) for q in line]
     if echo_line is not None:
-        e = needle_echo(
-            batch.frames, echo_line, half_width_px=cfg.echo_half_width_mm / cfg.pixel_mm
-        )
-        out["echo"], out["echo_contrast"] = float(e.level), float(e.contrast)
-        acq.extra["echo"], acq.extra["echo_contrast"] = out["echo"], out["echo_contrast"]
+        out.update(_read_echo(cfg, echo_line, batch, acq))
     return out
+
+
+def _read_echo(cfg: RestoreConfig, echo_line, batch, acq: Acquisition) -> dict:
+    """The needle's echo in the controller's band (``echo``, ``echo_contrast``,
+    ``echo_sd``: :class:`~vibalign.energy.NeedleEcho` level, contrast, level_sd),
+    recorded in ``acq.extra``."""
+    e = needle_echo(batch.frames, echo_line, half_width_px=cfg.echo_half_width_mm / cfg.pixel_mm)
+    got = dict(echo=float(e.level), echo_contrast=float(e.contrast), echo_sd=float(e.level_sd))
+    acq.extra.update(got)
+    return got
 
 
 class _CombinedControlled(_Controlled):
@@ -317,12 +323,7 @@ class _CombinedControlled(_Controlled):
             out["line_px"] = tuple(tuple(map(float, q)) for q in est.line_px)
             acq.extra["line_px"] = [list(q) for q in out["line_px"]]
         if self.state.echo_line is not None and self.state.phase == "echo":
-            half = cfg.echo_half_width_mm / cfg.pixel_mm
-            e = needle_echo(batch.frames, self.state.echo_line, half_width_px=half)
-            out["echo"], out["echo_contrast"] = float(e.level), float(e.contrast)
-            out["echo_sd"] = float(e.level_sd)
-            acq.extra.update(echo=out["echo"], echo_contrast=out["echo_contrast"],
-                             echo_sd=out["echo_sd"])  # fmt: skip
+            out.update(_read_echo(cfg, self.state.echo_line, batch, acq))
         return out
 
     def decide(self, acq: Acquisition, m: Measurement, batch) -> _Outcome | None:
