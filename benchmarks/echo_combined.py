@@ -7,7 +7,8 @@ its aligned translation over -6..6 deg about that middle (one 60-frame window pe
 deg), and the echo read in a band fixed from the aligned window's located line: over
 the whole band (as the one-axis echo does) and over its two end quarters (the longest
 lever arm).  Reports where each peaks (a Gaussian fit over the sweep) and its span.
-Not used by the controller yet: it measures whether a combined echo stage could work.
+It measured whether a combined echo stage could work, before axis "both" had one (the
+controller's stage: docs/algorithm.md, "The needle's echo, axis both").
 
     PYTHONPATH=src python benchmarks/echo_combined.py --seed 404 --trials 10 --workers 2
 """
