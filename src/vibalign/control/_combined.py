@@ -45,7 +45,9 @@ The decision
    estimate (``+-flank``, ``+-rotation_flank`` and the diagonals) that narrows the two
    intervals most per window it costs;
    while too few windows located the shaft for the profile model but one did, the next
-   window is around that one instead (:func:`_shaft_anchor`);
+   window is around that one instead (:func:`_shaft_anchor`); while none did and the
+   energies are alike within their noise (:func:`energy_flat`), the probe searches
+   farther out in translation instead (``shaft_search``, :func:`search_targets`);
 3. it stops when the intervals' half-widths are within ``peak_tolerance`` (mm) and
    ``rotation_tolerance`` (deg) ("converged"; with ``shaft_tolerance``, also when the
    imaged shaft's two ends are that close to the plane, :func:`shaft_sd`) or when the
@@ -93,10 +95,12 @@ __all__ = [
     "RidgeFit",
     "combined_step",
     "echo_targets",
+    "energy_flat",
     "fit_profile",
     "fit_ridge",
     "initial_combined_state",
     "ridge_energy",
+    "search_targets",
     "shaft_extent",
     "shaft_profile",
     "shaft_sd",
@@ -1115,6 +1119,58 @@ def shaft_sd(fit: RidgeFit | ProfileFit, shaft: tuple[float, float]) -> tuple[fl
     return out[0], out[1]
 
 
+def search_targets(cfg: RestoreConfig, state: CombinedState) -> list[tuple[float, float]]:
+    """The poses (mm, deg from the start) the search for the shaft visits, in order:
+    translations of ``k * probe_step`` for each ``k`` in ``shaft_search``, nearest
+    first, each first on the side whose opening translation window had more energy.
+    Empty before the opening design has been seen."""
+    h = state.history
+    if state.origin is None or len(h) < 4:
+        return []
+    side = 1.0 if h[1][2] >= h[3][2] else -1.0  # the design's (+probe_step, -probe_step)
+    o, t = state.origin, cfg.probe_step
+    return [_inside_travel(cfg, (o[0] + s * k * t, o[1]))
+            for k in sorted(cfg.shaft_search) for s in (side, -side)]  # fmt: skip
+
+
+def energy_flat(history, *, z: float) -> bool:
+    """Whether the windows' energies are alike within their noise: a chi-square test of
+    one constant energy (the inverse-variance mean) at the two-sided level of ``z``
+    standard deviations.  ``history`` rows are ``(mm, deg, E, sigma)``."""
+    from scipy.stats import chi2
+
+    h = np.asarray(history, float)
+    if h.shape[0] < 2:
+        return True
+    e, s = h[:, 2], np.maximum(h[:, 3], 1e-12)
+    w = 1.0 / s**2
+    stat = float(np.sum(w * (e - np.sum(w * e) / np.sum(w)) ** 2))
+    return stat <= float(chi2.isf(math.erfc(z / _SQRT2), h.shape[0] - 1))
+
+
+def _search_target(cfg: RestoreConfig, st: CombinedState, p) -> tuple[float, float] | None:
+    """The next pose of the search for the shaft (``shaft_search``), or None: a window
+    has located it (or read a profile along it), the windows' energies are not all
+    alike within their noise (:func:`energy_flat`: the model has a slope to follow), the
+    search cannot see the shaft (no ``pixel_mm``, model "ridge"), every target was
+    visited, or the budget cannot take the next."""
+    if not cfg.shaft_search or cfg.pixel_mm is None or cfg.combined_model != "profile":
+        return None
+    if st.shaft is not None or any(prof for prof in st.profiles):
+        return None
+    if not energy_flat(st.history, z=cfg.confidence_z):
+        return None  # the energy already rises somewhere: the model can follow it
+    ft, fr = cfg.flank, cfg.rotation_flank
+    for x in search_targets(cfg, st):
+        if any(math.hypot((x[0] - v[0]) / ft, (x[1] - v[1]) / fr) < REPEAT_RADIUS
+               for v in st.history):  # fmt: skip
+            continue
+        if st.iteration + _windows(cfg, p, x) + 1 > cfg.combined_positions:
+            return None
+        return x
+    return None
+
+
 def _shaft_anchor(cfg: RestoreConfig, st: CombinedState, p) -> tuple[float, float] | None:
     """The next pose around the window that saw the shaft best, while too few windows
     saw it for the profile model (the E_avg fallback is then all there is, and under
@@ -1242,6 +1298,10 @@ def combined_step(
         return new, CombinedCommand(*_towards(cfg, p, target), note="design")
     if not st.signal_seen:
         return done("no_signal", "no vibration signal in the opening windows")
+    target = _search_target(cfg, st, p)
+    if target is not None:  # no heatmap has shown the needle yet: look farther for it
+        new = dataclasses.replace(st, phase="search")
+        return new, CombinedCommand(*_towards(cfg, p, target), note="search for the shaft")
     fit = combined_fit(st)
     h = st.history
     best = max(h, key=lambda v: v[2])

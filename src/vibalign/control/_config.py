@@ -293,6 +293,16 @@ class RestoreConfig(Settings):
         wandering to the travel limit.  10 deg (half the default rotation travel,
         ``limits.max_travel_deg``): measured on a realistic tuning draw, it took the
         rotation's worst error from 9.7 to 4.2 deg.  ``None``: no prior.
+    shaft_search : tuple of float
+        Axis "both": while no window has located the shaft (the heatmaps show no needle,
+        though the energy may pass the noise floor), the probe looks for it in
+        translation at these multiples of ``probe_step`` from the start, nearest first,
+        the side whose opening window had the more energy first, within the budget;
+        the first window that locates the shaft ends the search.  Without a located
+        shaft the model has only E_avg, which tissue motion flattens far from the
+        needle: in realistic runs that started about 4 mm off the ridge (a steep needle
+        turned far), following it ended 13-15 deg off.  ``()``: no search.  Needs
+        ``pixel_mm``.
     pixel_mm : float or None
         Axis "both": lateral pixel size (mm) of the image, to place the imaged shaft
         (from :func:`~vibalign.energy.locate_needle`) along the probe's array; the
@@ -464,6 +474,7 @@ class RestoreConfig(Settings):
     combined_positions: Annotated[int, Field(ge=7)] = 14
     shaft_tolerance: _Positive | None = None
     rotation_prior_sd: _Positive | None = 10.0
+    shaft_search: Annotated[tuple[_Positive, ...], Field(strict=False)] = (2.0, 3.0)
     pixel_mm: _Positive | None = None
     region: Literal["shaft"] | None = None
     region_mm: _Positive = 2.0
