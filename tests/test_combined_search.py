@@ -13,7 +13,7 @@ from vibalign.control import RestoreConfig
 from vibalign.control._combined import (
     CombinedObservation,
     combined_step,
-    energy_flat,
+    energy_stands_out,
     initial_combined_state,
     ridge_energy,
     search_targets,
@@ -68,17 +68,18 @@ def _far_start(rng):
     return -(off0 + MID * math.sin(math.radians(cr))) / math.cos(math.radians(cr)), cr
 
 
-def test_energy_flat_tells_noise_from_a_slope():
+def test_energy_stands_out_for_a_rise_not_for_noise_or_a_fall():
     rng = np.random.default_rng(5)
-    flat = slope = 0
+    noise_out = rise_out = fall_out = 0
     for _ in range(40):
         sd = rng.uniform(5, 50, 6)
         noise = [(0, 0, 500 + s * rng.standard_normal(), s) for s in sd]
-        flat += energy_flat(noise, z=1.96)
-        rising = [(0, 0, 500 + 4 * k * 20 + 20 * rng.standard_normal(), 20) for k in range(6)]
-        slope += not energy_flat(rising, z=1.96)
-    assert flat >= 34 and slope == 40  # a 5 % test level: about 2 of 40 flat ones rejected
-    assert energy_flat([(0, 0, 1.0, 1.0)], z=1.96)
+        noise_out += energy_stands_out(noise, z=1.96)
+        rise = [(0, 0, 500 + 20 * rng.standard_normal(), 20.0) for _ in range(5)]
+        rise_out += energy_stands_out([*rise, (0, 0, 700.0, 20.0)], z=1.96)
+        fall_out += energy_stands_out([*rise, (0, 0, 300.0, 20.0)], z=1.96)
+    assert noise_out <= 6 and rise_out == 40 and fall_out <= 6
+    assert not energy_stands_out([(0, 0, 1.0, 1.0), (0, 0, 9.0, 1.0)], z=1.96)
 
 
 def test_the_search_visits_farther_translations_until_a_window_shows_the_shaft():
@@ -141,7 +142,7 @@ def test_the_search_stays_within_the_budget():
 def test_the_search_brings_the_needle_into_view_more_often_on_flat_far_landscapes():
     """20 drawn landscapes whose ridge the start misses by 3.6-4.5 mm and whose energy is
     flat beyond 2.5 mm: with the search at least 16 end with the shaft's middle within
-    1 mm of the plane, at least 3 more than without (measured 17 and 12)."""
+    1 mm of the plane, at least 3 more than without (measured 19 and 12)."""
     rng = np.random.default_rng(11)
     on = off = 0
     for k in range(20):

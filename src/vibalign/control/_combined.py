@@ -45,8 +45,8 @@ The decision
    estimate (``+-flank``, ``+-rotation_flank`` and the diagonals) that narrows the two
    intervals most per window it costs;
    while too few windows located the shaft for the profile model but one did, the next
-   window is around that one instead (:func:`_shaft_anchor`); while none did and the
-   energies are alike within their noise (:func:`energy_flat`), the probe searches
+   window is around that one instead (:func:`_shaft_anchor`); while none did and no
+   window's energy stands out of the others' (:func:`energy_stands_out`), the probe searches
    farther out in translation instead (``shaft_search``, :func:`search_targets`);
 3. it stops when the intervals' half-widths are within ``peak_tolerance`` (mm) and
    ``rotation_tolerance`` (deg) ("converged"; with ``shaft_tolerance``, also when the
@@ -95,7 +95,7 @@ __all__ = [
     "RidgeFit",
     "combined_step",
     "echo_targets",
-    "energy_flat",
+    "energy_stands_out",
     "fit_profile",
     "fit_ridge",
     "initial_combined_state",
@@ -1133,32 +1133,31 @@ def search_targets(cfg: RestoreConfig, state: CombinedState) -> list[tuple[float
             for k in sorted(cfg.shaft_search) for s in (side, -side)]  # fmt: skip
 
 
-def energy_flat(history, *, z: float) -> bool:
-    """Whether the windows' energies are alike within their noise: a chi-square test of
-    one constant energy (the inverse-variance mean) at the two-sided level of ``z``
-    standard deviations.  ``history`` rows are ``(mm, deg, E, sigma)``."""
-    from scipy.stats import chi2
-
+def energy_stands_out(history, *, z: float) -> bool:
+    """Whether the most energetic window stands out of the others: its energy exceeds
+    their median by more than ``z`` times the two's combined noise.  A rise points to
+    the needle; a window that merely reads low (a fall, or noise) does not say where it
+    is.  ``history`` rows are ``(mm, deg, E, sigma)``; False for fewer than 3 windows."""
     h = np.asarray(history, float)
-    if h.shape[0] < 2:
-        return True
-    e, s = h[:, 2], np.maximum(h[:, 3], 1e-12)
-    w = 1.0 / s**2
-    stat = float(np.sum(w * (e - np.sum(w * e) / np.sum(w)) ** 2))
-    return stat <= float(chi2.isf(math.erfc(z / _SQRT2), h.shape[0] - 1))
+    if h.shape[0] < 3:
+        return False
+    best = int(np.argmax(h[:, 2]))
+    rest = np.delete(h, best, axis=0)
+    mid = rest[np.argsort(rest[:, 2])[(rest.shape[0] - 1) // 2]]  # the (lower) median
+    return bool(h[best, 2] - mid[2] > z * math.hypot(h[best, 3], mid[3]))
 
 
 def _search_target(cfg: RestoreConfig, st: CombinedState, p) -> tuple[float, float] | None:
     """The next pose of the search for the shaft (``shaft_search``), or None: a window
-    has located it (or read a profile along it), the windows' energies are not all
-    alike within their noise (:func:`energy_flat`: the model has a slope to follow), the
+    has located it (or read a profile along it), a window's energy stands out of the
+    others' (:func:`energy_stands_out`: the model has a rise to follow), the
     search cannot see the shaft (no ``pixel_mm``, model "ridge"), every target was
     visited, or the budget cannot take the next."""
     if not cfg.shaft_search or cfg.pixel_mm is None or cfg.combined_model != "profile":
         return None
     if st.shaft is not None or any(prof for prof in st.profiles):
         return None
-    if not energy_flat(st.history, z=cfg.confidence_z):
+    if energy_stands_out(st.history, z=cfg.confidence_z):
         return None  # the energy already rises somewhere: the model can follow it
     ft, fr = cfg.flank, cfg.rotation_flank
     for x in search_targets(cfg, st):
