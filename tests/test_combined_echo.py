@@ -151,3 +151,68 @@ def test_an_echo_noisier_than_its_turn_ends_at_the_models_estimate():
     unchecked, *_ = _drive(cfg.replace(echo_refine=True, echo_noise_check=False), 0.5, 3.0,
                            echo, seed=4, echo_sd=1.0)  # fmt: skip
     assert unchecked[1] != pytest.approx(plain[1], abs=0.5 * cfg.min_step_deg)
+
+
+def _coupled_echo(ye, re_, *, a=50.0, b=0.4, s=-0.03):
+    """An echo peaking at the pose ``(ye, re_)`` whose ridge tilts as the simulator's:
+    sharp in the elevation of the shaft's middle (``a`` grey levels per mm squared),
+    shallow in the turn (``b`` per deg squared), the elevation's peak moving ``s`` mm per
+    deg of turn, so that with the middle off the plane the turn's peak moves about
+    ``a s / (a s^2 + b)`` deg per mm (-3.8 here; 2.7-6.2 measured)."""
+    mid = 0.5 * (SHAFT[0] + SHAFT[1])
+
+    def echo(mm, deg):
+        u = (mm - ye) * math.cos(math.radians(re_)) + mid * math.sin(math.radians(deg - re_))
+        w = deg - re_
+        return 200.0 - a * (u - s * w) ** 2 - b * w**2
+
+    return echo
+
+
+def test_the_translation_triple_puts_the_middle_in_the_plane_before_the_turn():
+    """Drawn landscapes whose echo peaks 0.1-0.25 mm (at the shaft's middle) and 0.3-1
+    deg from the energy's peak: with the translation triple at least 17 of 20 end within
+    0.3 deg and 0.05 mm of the echo's peak, the turn alone at most 10 (measured 19 and 0)."""
+    rng = np.random.default_rng(31)
+    mid = 0.5 * (SHAFT[0] + SHAFT[1])
+    with_t = alone = 0
+    for k in range(20):
+        cy, cr = rng.uniform(-2.5, 2.5), rng.uniform(-10, 10)
+        du = rng.choice((-1, 1)) * rng.uniform(0.1, 0.25)
+        dr = rng.choice((-1, 1)) * rng.uniform(0.3, 1.0)
+        ye = cy + (du - mid * math.sin(math.radians(dr))) / math.cos(math.radians(cr + dr))
+        echo = _coupled_echo(ye, cr + dr)
+
+        def close(p, ye=ye, re_=cr + dr):
+            u = (p[0] - ye) * math.cos(math.radians(re_)) + mid * math.sin(math.radians(p[1] - re_))
+            return abs(p[1] - re_) <= 0.3 and abs(u) <= 0.05
+
+        on, *_ = _drive(_config(echo_refine=True), cy, cr, echo, seed=k, echo_sd=0.02)
+        off, *_ = _drive(_config(echo_refine=True, echo_translation_step=None), cy, cr, echo,
+                         seed=k, echo_sd=0.02)  # fmt: skip
+        with_t += close(on)
+        alone += close(off)
+    assert with_t >= 17 and alone <= 10
+
+
+def test_the_translation_triple_moves_only_the_translation_then_turns_there():
+    cfg = _config(echo_refine=True)
+    _, phases, poses, state = _drive(cfg, 0.8, -4.0, _coupled_echo(0.9, -3.5), echo_sd=0.02)
+    read = [q for q, ph in zip(poses, phases, strict=True) if ph == "echo"]
+    cy, cr = state.estimate
+    h = cfg.echo_translation_step
+    first = read[:3]  # the translation triple about the model's estimate (a window that
+    # lands within flank_reuse of a target, the last step shortened by the limits, counts)
+    got = sorted(q[0] - cy for q in first)
+    assert got == pytest.approx([-h, 0.0, h], abs=cfg.flank_reuse * h)
+    assert all(abs(q[1] - cr) <= cfg.min_step_deg for q in first)
+    # then the turn about the shaft's middle, from the translation's vertex
+    assert state.echo_center[1] == pytest.approx(cr) and state.echo_center[0] != cy
+    assert len(read) >= 6
+    _, phases_off, _, _ = _drive(
+        cfg.replace(echo_translation_step=None), 0.8, -4.0, _coupled_echo(0.9, -3.5),
+        echo_sd=0.02,
+    )  # fmt: skip
+    assert phases_off.count("echo") == phases.count("echo") - 3
+    with pytest.raises(ValueError, match="echo_translation_step"):
+        _config(echo_translation_step=0.0)

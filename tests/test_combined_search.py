@@ -164,3 +164,23 @@ def test_the_search_leaves_a_landscape_with_a_slope_alone():
         p_off, _ = _drive(_config(shaft_search=()), cy, cr, seed=k, cut_mm=math.inf, cv=0.03)
         same += p_on == pytest.approx(p_off) and "search for the shaft" not in notes
     assert same >= 9
+
+
+def test_a_run_out_of_windows_ends_at_the_best_window_not_at_an_unseen_estimate():
+    """The model puts the peak beyond every window seen and the budget cannot take the
+    probe there: the run ends at the most energetic window, not at a pose no window saw."""
+    cfg = _config(combined_positions=7)
+    state, p, notes = initial_combined_state(cfg), (0.0, 0.0), []
+    for _ in range(20):
+        e = float(ridge_energy(p[0], p[1], floor=40.0, amplitude=260.0, center_mm=6.0,
+                               center_deg=0.0, width=1.4, shaft=SHAFT))  # fmt: skip
+        obs = CombinedObservation(e, p[0], p[1], noise_floor=2.0, shaft_mm=SHAFT)
+        state, cmd = combined_step(state, obs)
+        notes.append(cmd.note)
+        p = (p[0] + cmd.move_mm, p[1] + cmd.move_deg)
+        if cmd.done:
+            break
+    assert state.status == "budget" and any("best window" in n for n in notes)
+    best = max(state.history, key=lambda v: v[2])
+    assert p == pytest.approx((best[0], best[1]))
+    assert state.estimate[0] > best[0] + cfg.flank  # the estimate lay beyond every window

@@ -52,10 +52,14 @@ The decision
    ``rotation_tolerance`` (deg) ("converged"; with ``shaft_tolerance``, also when the
    imaged shaft's two ends are that close to the plane, :func:`shaft_sd`) or when the
    next window would overrun ``combined_positions`` ("budget"), and goes to the
-   estimate;
+   estimate (to the best window seen instead when the estimate lies beyond a flank
+   from every window: no window has looked there);
 4. with ``echo_refine`` (on by default), instead of ending there it reads the needle's
    own B-mode echo (:func:`vibalign.energy.needle_echo`, in the band about the shaft
-   located in the most energetic window) in three windows turned by
+   located in the most energetic window): first in three windows translated by
+   ``-+echo_translation_step`` (:func:`echo_translation_targets`), whose vertex puts the
+   shaft's middle in the plane (the echo's peak in the turn moves with it), then in
+   three windows turned by
    ``-+echo_rotation_step`` about the middle of the imaged shaft (:func:`echo_targets`),
    and ends at the vertex of the parabola through them, turned about that middle; an
    end the brightest moves the three (``echo_shifts``), and a flat echo or a window
@@ -95,6 +99,7 @@ __all__ = [
     "RidgeFit",
     "combined_step",
     "echo_targets",
+    "echo_translation_targets",
     "energy_stands_out",
     "fit_profile",
     "fit_ridge",
@@ -954,6 +959,10 @@ class CombinedState:
     echo_points: tuple[tuple[float, float, float, float], ...] = ()
     echo_shifts: int = 0
     echo_status: str | None = None
+    # the translation triple before the turn (echo_translation_step): its reads, shifts
+    echo_axis: str = "rotation"
+    echo_t_points: tuple[tuple[float, float, float, float], ...] = ()
+    echo_t_shifts: int = 0
 
 
 def initial_combined_state(config: RestoreConfig) -> CombinedState:
@@ -1170,6 +1179,14 @@ def _search_target(cfg: RestoreConfig, st: CombinedState, p) -> tuple[float, flo
     return None
 
 
+def _best_seen(st: CombinedState) -> tuple[float, float]:
+    """The pose (mm, deg) of the window whose shaft profile is brightest, or of the most
+    energetic window when none located the shaft."""
+    seen = [(max(e for _, e in prof), i) for i, prof in enumerate(st.profiles) if prof]
+    i = max(seen)[1] if seen else max(range(len(st.history)), key=lambda k: st.history[k][2])
+    return (st.history[i][0], st.history[i][1])
+
+
 def _shaft_anchor(cfg: RestoreConfig, st: CombinedState, p) -> tuple[float, float] | None:
     """The next pose around the window that saw the shaft best, while too few windows
     saw it for the profile model (the E_avg fallback is then all there is, and under
@@ -1274,10 +1291,11 @@ def combined_step(
     def finish(status: str, note: str, target):
         """The model's stage ends at ``target``: go there, or read the echo about it."""
         if cfg.uses_echo and st.best_line is not None and st.shaft is not None:
+            first = "translation" if cfg.echo_translation_step is not None else "rotation"
             new = dataclasses.replace(
                 st, phase="echo", estimate=target, echo_line=st.best_line,
                 echo_center=target, echo_points=(), echo_shifts=0,
-                echo_status=status,
+                echo_status=status, echo_axis=first, echo_t_points=(), echo_t_shifts=0,
             )  # fmt: skip
             return _echo_next(new, p, done)
         return done(status, note, target)
@@ -1330,7 +1348,9 @@ def combined_step(
         return done("max_iterations", "to estimate", c)
     if near > 1.0:  # far from every window: go and look there
         if used + _windows(cfg, p, c) + 1 > cfg.combined_positions:
-            return finish("budget", "to estimate", c)
+            # no window left to look there: end where the needle was seen best, not at
+            # a pose no window has seen (an E_avg fit can extrapolate anywhere)
+            return finish("budget", "to best window (estimate unseen)", _best_seen(st))
         new = dataclasses.replace(st, phase="approach")
         return new, CombinedCommand(*_towards(cfg, p, c), note="approach")
     # near the estimate: the window that narrows both intervals most per window it costs
@@ -1376,6 +1396,60 @@ def echo_targets(cfg: RestoreConfig, st: CombinedState) -> list[tuple[float, flo
     return poses
 
 
+def echo_translation_targets(cfg: RestoreConfig, st: CombinedState) -> list[tuple[float, float]]:
+    """The translation triple about :attr:`CombinedState.echo_center` (mm, deg), inside
+    the travel: ``-echo_translation_step``, 0 and ``+echo_translation_step`` along the
+    elevation, at the centre's rotation."""
+    cy, cr = st.echo_center
+    h = float(cfg.echo_translation_step)
+    return [_inside_travel(cfg, (cy + k * h, cr)) for k in (-1, 0, 1)]
+
+
+def _echo_t_read(cfg: RestoreConfig, points, target):
+    """The translation-triple window read at ``target`` (within ``flank_reuse`` of its
+    step in translation, ``min_step_deg`` in rotation), or None."""
+    h, r = float(cfg.echo_translation_step) * cfg.flank_reuse, cfg.min_step_deg
+    near = [q for q in points if abs(q[0] - target[0]) <= h and abs(q[1] - target[1]) <= r]
+    return min(near, key=lambda q: abs(q[0] - target[0])) if near else None
+
+
+def _echo_translation(st: CombinedState, p, done):
+    """The translation triple (``echo_axis`` "translation"): go to the nearest window not
+    read yet, or put the centre at the vertex of the three (an end the brightest moves
+    them by a step, at most ``echo_shifts`` times) and go on to the turn there.  A flat,
+    squeezed or noisy triple leaves the centre where it is."""
+    cfg = st.config
+    targets = echo_translation_targets(cfg, st)
+    read = [_echo_t_read(cfg, st.echo_t_points, t) for t in targets]
+    missing = [t for t, q in zip(targets, read, strict=True) if q is None]
+    if missing:
+        if st.iteration >= cfg.max_iterations:
+            return done("max_iterations", "to estimate", st.echo_center, st)
+        t = min(missing, key=lambda t: abs(t[0] - p[0]))
+        return st, CombinedCommand(*_towards(cfg, p, t), note="echo (translation)")
+    xs = [q[0] for q in read]
+    ys = [q[2] for q in read]
+    sds = [q[3] for q in read]
+    cy, cr = st.echo_center
+    v = cy
+    check = cfg.echo_noise_check
+    if len(set(xs)) == 3 and max(ys) - min(ys) >= cfg.echo_min_span:
+        if ys[1] >= ys[0] and ys[1] >= ys[2]:
+            peak = min(max(parabolic_peak(xs, ys, log=False), xs[0]), xs[2])
+            if not check or _vertex_sd(xs, ys, sds) <= cfg.echo_translation_step:
+                v = peak
+        elif not check or _brighter(ys, sds, cfg.confidence_z):
+            end = read[0] if ys[0] > ys[2] else read[2]
+            if st.echo_t_shifts < cfg.echo_shifts:  # the echo rises beyond an end
+                moved = dataclasses.replace(
+                    st, echo_center=(end[0], cr), echo_t_shifts=st.echo_t_shifts + 1
+                )
+                return _echo_translation(moved, p, done)
+            v = end[0]
+    turn = dataclasses.replace(st, echo_axis="rotation", echo_center=(v, cr), echo_points=())
+    return _echo_next(turn, p, done)
+
+
 def _echo_read(cfg: RestoreConfig, points, target):
     """The echo window read closest to ``target`` (within ``flank_reuse`` of
     ``echo_step`` in translation and of ``echo_rotation_step`` in rotation), as
@@ -1417,6 +1491,8 @@ def _echo_next(st: CombinedState, p, done):
     of the parabola through them in grey levels (a log-compressed Gaussian echo), turned
     about the shaft's middle; an end the brightest moves the three (``echo_shifts``)."""
     cfg = st.config
+    if st.echo_axis == "translation":
+        return _echo_translation(st, p, done)
     targets = echo_targets(cfg, st)
     read = [_echo_read(cfg, st.echo_points, t) for t in targets]
     missing = [t for t, q in zip(targets, read, strict=True) if q is None]
@@ -1469,5 +1545,9 @@ def _echo_window(st: CombinedState, o: CombinedObservation, p, done):
     if not ok:
         return _echo_gone(st, done, "to estimate (no echo)")
     sd = float(o.echo_sd) if o.echo_sd is not None and math.isfinite(o.echo_sd) else 0.0
-    new = dataclasses.replace(st, echo_points=(*st.echo_points, (p[0], p[1], float(o.echo), sd)))
+    point = (p[0], p[1], float(o.echo), sd)
+    if st.echo_axis == "translation":
+        new = dataclasses.replace(st, echo_t_points=(*st.echo_t_points, point))
+    else:
+        new = dataclasses.replace(st, echo_points=(*st.echo_points, point))
     return _echo_next(new, p, done)

@@ -353,11 +353,13 @@ class RestoreConfig(Settings):
     echo_refine : bool
         Left out: true (measured, docs/results.md, "The needle's echo" and "Axis both
         with the needle's echo"; false gives the runs of before, window for window).  Axis
-        "both": where the model's stage ends, three windows turned by
+        "both": where the model's stage ends, three windows translated by
+        ``-echo_translation_step``, 0 and ``+echo_translation_step`` (their vertex puts
+        the shaft's middle in the plane), then three turned by
         ``-echo_rotation_step``, 0 and ``+echo_rotation_step`` about the middle of the
         imaged shaft (the plane keeps crossing the shaft there, only its ends move),
         and the run ends at the vertex of their echo, turned about that middle: up to
-        ``3 + 2 * echo_shifts`` windows beyond ``combined_positions``.  Strategies
+        ``6 + 4 * echo_shifts`` windows beyond ``combined_positions``.  Strategies
         "flank" and "model", one axis ("paper" and "refine" ignore it): where the
         energy converges, take three
         windows at ``-echo_step``, 0 and ``+echo_step`` about its estimate and go to the
@@ -377,6 +379,15 @@ class RestoreConfig(Settings):
         Axis "both": spacing (deg) of the three echo windows turned about the shaft's
         middle (2.0, as the one-axis rotation's ``echo_step``; 1.25 and 3.0 measured no
         better on the tuning draws, docs/results.md).
+    echo_translation_step : float or None
+        Axis "both": before the turn, three echo windows translated by
+        ``-echo_translation_step``, 0 and ``+echo_translation_step`` (mm) about the
+        model's estimate put the shaft's middle in the plane, and the turn is read
+        there.  The echo couples the two: with the middle 0.25 mm off the plane, its
+        peak in the turn moves 0.7-2.9 deg (``benchmarks/echo_coupling.py``), while in
+        translation it is sharp (about 50 grey levels per mm squared) and hardly moves
+        with the turn (0.002-0.07 mm per deg).  0.15 mm keeps the three on the echo's
+        parabolic top (0.4 mm reaches its tissue floor).  ``None``: the turn alone.
     echo_noise_check : bool
         Axis "both": check the echo against its own noise
         (:attr:`~vibalign.energy.NeedleEcho.level_sd`, each window's): the turn's vertex,
@@ -487,6 +498,7 @@ class RestoreConfig(Settings):
     echo_step: Annotated[_Positive | None, _axis_default("echo_step")] = None
     echo_noise_check: bool = True
     echo_rotation_step: _Positive = 2.0
+    echo_translation_step: _Positive | None = 0.15
     echo_rotation_max_sd: _Positive = 0.5
     echo_half_width_mm: _Positive = 1.5
     echo_min_contrast: _NonNegative = 2.0
