@@ -27,19 +27,19 @@ GRID = np.arange(-8, 9) * 0.5  # deg about the shaft's middle
 OFFSETS = (-0.5, -0.25, 0.0, 0.25, 0.5)  # mm, the middle's distance from the plane
 
 
-def _peak(y: np.ndarray) -> float:
+def _peak(y: np.ndarray, grid: np.ndarray = GRID) -> float:
     """The centre of a Gaussian fitted to the sweep (nan when it falls outside)."""
     from scipy.optimize import curve_fit
 
     def f(x, base, amp, centre, width):
         return base + amp * np.exp(-((x - centre) ** 2) / (2 * width**2))
 
-    p0 = [float(y.min()), float(np.ptp(y)) + 1e-6, float(GRID[np.argmax(y)]), 3.0]
+    p0 = [float(y.min()), float(np.ptp(y)) + 1e-6, float(grid[np.argmax(y)]), 3.0]
     try:
-        p, _ = curve_fit(f, GRID, y, p0=p0, maxfev=20000)
+        p, _ = curve_fit(f, grid, y, p0=p0, maxfev=20000)
     except RuntimeError:
         return float("nan")
-    return float(p[2]) if GRID[0] <= p[2] <= GRID[-1] else float("nan")
+    return float(p[2]) if grid[0] <= p[2] <= grid[-1] else float("nan")
 
 
 def sweep(spec: dict) -> dict:
@@ -55,27 +55,28 @@ def sweep(spec: dict) -> dict:
     line = locate_needle(bandpass_energy(b.frames, fs=b.fs)).line_px
     (c0, _), (c1, _) = line
     mid_mm = (0.5 * (c0 + c1) + 0.5 - 0.5 * b.frames.shape[2]) * px  # from the centre line
+    offsets, grid = spec["offsets_mm"], np.asarray(spec["grid_deg"])
     levels = []
-    for d in OFFSETS:
+    for d in offsets:
         row = []
-        for th in GRID:
+        for th in grid:
             off = d - mid_mm * math.sin(math.radians(th))
             w.misalign(offset_mm=float(off), rotation_deg=float(th))
             row.append(needle_echo(w.source.acquire(60).frames, line, half_width_px=half).level)
         levels.append(row)
     levels = np.asarray(levels)
-    peaks = np.array([_peak(r) for r in levels])
+    peaks = np.array([_peak(r, grid) for r in levels])
     ok = np.isfinite(peaks)
-    slope = float(np.polyfit(np.asarray(OFFSETS)[ok], peaks[ok], 1)[0]) if ok.sum() >= 3 else None
+    slope = float(np.polyfit(np.asarray(offsets)[ok], peaks[ok], 1)[0]) if ok.sum() >= 3 else None
     return {
         "id": spec["id"],
         "angle_deg": spec["overrides"]["insertion_angle_deg"],
         "shaft_middle_mm": mid_mm,
-        "offsets_mm": list(OFFSETS),
+        "offsets_mm": list(offsets),
         "peak_deg": peaks.tolist(),
         "max_level": levels.max(axis=1).tolist(),
         "slope_deg_per_mm": slope,
-        "grid_deg": GRID.tolist(),
+        "grid_deg": grid.tolist(),
         "levels": levels.tolist(),
     }
 
@@ -88,11 +89,21 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=5555)
     ap.add_argument("--trials", type=int, default=4)
     ap.add_argument("--preset", default="default")
+    ap.add_argument(
+        "--offsets",
+        default=",".join(map(str, OFFSETS)),
+        help="the middle's distances from the plane (mm), comma-separated",
+    )
+    ap.add_argument("--step", type=float, default=0.5, help="rotation grid step (deg)")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--out", default="benchmarks/results/echo_coupling.json")
     a = ap.parse_args()
     t0 = time.perf_counter()
-    specs = combined_specs(a.trials, seed=a.seed, preset=a.preset)
+    offsets = [float(v) for v in a.offsets.split(",")]
+    n = round(4.0 / a.step)
+    grid = (np.arange(-n, n + 1) * a.step).tolist()
+    specs = [{**s, "offsets_mm": offsets, "grid_deg": grid}
+             for s in combined_specs(a.trials, seed=a.seed, preset=a.preset)]  # fmt: skip
     rows = list(map_tasks(sweep, specs, workers=a.workers))
     result = {"simulated": True, "seed": a.seed, "preset": a.preset, "rows": rows,
               "wall_s": time.perf_counter() - t0}  # fmt: skip
@@ -104,9 +115,9 @@ def main() -> None:
         f"({result['wall_s']:.0f} s): the echo's rotation peak (deg) with the shaft's "
         "middle d mm off the plane, and its highest level"
     )
-    head = " | ".join(f"d {d:+.2f}" for d in OFFSETS)
+    head = " | ".join(f"d {d:+.2f}" for d in offsets)
     print(f"| needle (deg) | {head} | slope (deg/mm) |")
-    print("|---" * (len(OFFSETS) + 2) + "|")
+    print("|---" * (len(offsets) + 2) + "|")
     for r in rows:
         cells = " | ".join(
             f"{p:+.2f} ({m:.1f})" for p, m in zip(r["peak_deg"], r["max_level"], strict=True)
