@@ -1482,7 +1482,8 @@ def _brighter(ys, sds, z: float) -> bool:
 
 
 def _echo_gone(st: CombinedState, done, note: str):
-    """The echo cannot decide: end at the model's estimate, as without the echo."""
+    """The echo cannot decide: end at its centre, the model's estimate (moved into the
+    plane by the translation triple where that one decided), as without the echo."""
     return done(st.echo_status or "converged", note, st.echo_center, st)
 
 
