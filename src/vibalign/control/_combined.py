@@ -1413,6 +1413,21 @@ def _echo_t_read(cfg: RestoreConfig, points, target):
     return min(near, key=lambda q: abs(q[0] - target[0])) if near else None
 
 
+def _triple(st: CombinedState, p, done, targets, read, *, axis: int, note: str):
+    """``(step, (xs, ys, sds))`` of an echo triple: while a target has no read, ``step``
+    goes to the nearest along ``axis`` (0 mm, 1 deg; or stops at ``max_iterations``);
+    once all three are read, ``step`` is None and the reads' coordinates along ``axis``,
+    levels and level sds follow."""
+    cfg = st.config
+    missing = [t for t, q in zip(targets, read, strict=True) if q is None]
+    if missing:
+        if st.iteration >= cfg.max_iterations:
+            return done("max_iterations", "to estimate", st.echo_center, st), ((), (), ())
+        t = min(missing, key=lambda t: abs(t[axis] - p[axis]))
+        return (st, CombinedCommand(*_towards(cfg, p, t), note=note)), ((), (), ())
+    return None, tuple([q[k] for q in read] for k in (axis, 2, 3))
+
+
 def _echo_translation(st: CombinedState, p, done):
     """The translation triple (``echo_axis`` "translation"): go to the nearest window not
     read yet, or put the centre at the vertex of the three (an end the brightest moves
@@ -1421,15 +1436,9 @@ def _echo_translation(st: CombinedState, p, done):
     cfg = st.config
     targets = echo_translation_targets(cfg, st)
     read = [_echo_t_read(cfg, st.echo_t_points, t) for t in targets]
-    missing = [t for t, q in zip(targets, read, strict=True) if q is None]
-    if missing:
-        if st.iteration >= cfg.max_iterations:
-            return done("max_iterations", "to estimate", st.echo_center, st)
-        t = min(missing, key=lambda t: abs(t[0] - p[0]))
-        return st, CombinedCommand(*_towards(cfg, p, t), note="echo (translation)")
-    xs = [q[0] for q in read]
-    ys = [q[2] for q in read]
-    sds = [q[3] for q in read]
+    step, (xs, ys, sds) = _triple(st, p, done, targets, read, axis=0, note="echo (translation)")
+    if step is not None:
+        return step
     cy, cr = st.echo_center
     v = cy
     check = cfg.echo_noise_check
@@ -1496,15 +1505,9 @@ def _echo_next(st: CombinedState, p, done):
         return _echo_translation(st, p, done)
     targets = echo_targets(cfg, st)
     read = [_echo_read(cfg, st.echo_points, t) for t in targets]
-    missing = [t for t, q in zip(targets, read, strict=True) if q is None]
-    if missing:
-        if st.iteration >= cfg.max_iterations:
-            return done("max_iterations", "to estimate", st.echo_center, st)
-        t = min(missing, key=lambda t: abs(t[1] - p[1]))
-        return st, CombinedCommand(*_towards(cfg, p, t), note="echo")
-    xs = [q[1] for q in read]
-    ys = [q[2] for q in read]
-    sds = [q[3] for q in read]
+    step, (xs, ys, sds) = _triple(st, p, done, targets, read, axis=1, note="echo")
+    if step is not None:
+        return step
     if len(set(xs)) < 3:  # squeezed by the travel limit
         return _echo_gone(st, done, "to estimate")
     if max(ys) - min(ys) < cfg.echo_min_span:  # flat: it tells nothing
