@@ -22,36 +22,17 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _echo_sweep import aligned_shaft, gaussian_peak
 
 GRID = np.arange(-12, 13) * 0.5  # deg about the shaft's middle
 
 
-def _peak(y: np.ndarray) -> float:
-    from scipy.optimize import curve_fit
-
-    def f(x, a, c, s, b):
-        return b + a * np.exp(-((x - c) ** 2) / (2 * s * s))
-
-    try:
-        p0 = [np.ptp(y), GRID[np.argmax(y)], 3.0, y.min()]
-        p, _ = curve_fit(f, GRID, y, p0=p0, maxfev=20000)
-    except RuntimeError:
-        return float("nan")
-    return float(p[1]) if GRID[0] <= p[1] <= GRID[-1] else float("nan")
-
-
 def sweep(spec: dict) -> dict:
     """One world (top-level: pickled to workers)."""
-    from vibalign.control import RestoreConfig
-    from vibalign.energy import bandpass_energy, locate_needle, needle_echo
-    from vibalign.sim import SimWorld
+    from vibalign.energy import needle_echo
 
-    w = SimWorld.create(seed=spec["seed"], preset=spec["preset"], **spec["overrides"])
-    px = float(w.imaging.pixel_mm[1])
-    half = RestoreConfig().echo_half_width_mm / px
-    b = w.source.acquire(60)
-    (c0, r0), (c1, r1) = line = locate_needle(bandpass_energy(b.frames, fs=b.fs)).line_px
-    mid_mm = (0.5 * (c0 + c1) + 0.5 - 0.5 * b.frames.shape[2]) * px  # from the centre line
+    w, line, half, mid_mm = aligned_shaft(spec)
+    (c0, r0), (c1, r1) = line
     length = math.hypot(c1 - c0, r1 - r0)
     dc, dr = (c1 - c0) / length, (r1 - r0) / length
     q = 0.25 * length
@@ -67,8 +48,8 @@ def sweep(spec: dict) -> dict:
         "id": spec["id"],
         "angle_deg": spec["overrides"]["insertion_angle_deg"],
         "shaft_middle_mm": mid_mm,
-        "whole_peak_deg": _peak(whole),
-        "ends_peak_deg": _peak(outer),
+        "whole_peak_deg": gaussian_peak(whole, GRID),
+        "ends_peak_deg": gaussian_peak(outer, GRID),
         "whole_span": float(np.ptp(whole)),
         "ends_span": float(np.ptp(outer)),
         "grid_deg": GRID.tolist(),

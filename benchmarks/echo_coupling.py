@@ -22,39 +22,17 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _echo_sweep import aligned_shaft, gaussian_peak
 
 GRID = np.arange(-8, 9) * 0.5  # deg about the shaft's middle
 OFFSETS = (-0.5, -0.25, 0.0, 0.25, 0.5)  # mm, the middle's distance from the plane
 
 
-def _peak(y: np.ndarray, grid: np.ndarray = GRID) -> float:
-    """The centre of a Gaussian fitted to the sweep (nan when it falls outside)."""
-    from scipy.optimize import curve_fit
-
-    def f(x, base, amp, centre, width):
-        return base + amp * np.exp(-((x - centre) ** 2) / (2 * width**2))
-
-    p0 = [float(y.min()), float(np.ptp(y)) + 1e-6, float(grid[np.argmax(y)]), 3.0]
-    try:
-        p, _ = curve_fit(f, grid, y, p0=p0, maxfev=20000)
-    except RuntimeError:
-        return float("nan")
-    return float(p[2]) if grid[0] <= p[2] <= grid[-1] else float("nan")
-
-
 def sweep(spec: dict) -> dict:
     """One world (top-level: pickled to workers)."""
-    from vibalign.control import RestoreConfig
-    from vibalign.energy import bandpass_energy, locate_needle, needle_echo
-    from vibalign.sim import SimWorld
+    from vibalign.energy import needle_echo
 
-    w = SimWorld.create(seed=spec["seed"], preset=spec["preset"], **spec["overrides"])
-    px = float(w.imaging.pixel_mm[1])
-    half = RestoreConfig().echo_half_width_mm / px
-    b = w.source.acquire(60)
-    line = locate_needle(bandpass_energy(b.frames, fs=b.fs)).line_px
-    (c0, _), (c1, _) = line
-    mid_mm = (0.5 * (c0 + c1) + 0.5 - 0.5 * b.frames.shape[2]) * px  # from the centre line
+    w, line, half, mid_mm = aligned_shaft(spec)
     offsets, grid = spec["offsets_mm"], np.asarray(spec["grid_deg"])
     levels = []
     for d in offsets:
@@ -65,7 +43,7 @@ def sweep(spec: dict) -> dict:
             row.append(needle_echo(w.source.acquire(60).frames, line, half_width_px=half).level)
         levels.append(row)
     levels = np.asarray(levels)
-    peaks = np.array([_peak(r, grid) for r in levels])
+    peaks = np.array([gaussian_peak(r, grid) for r in levels])
     ok = np.isfinite(peaks)
     slope = float(np.polyfit(np.asarray(offsets)[ok], peaks[ok], 1)[0]) if ok.sum() >= 3 else None
     return {
