@@ -243,7 +243,8 @@ def test_combined_restore_on_drawn_small_worlds_brings_the_translation_back():
                     **w.restore_kwargs())  # fmt: skip
         # the budget, the final check and a longer last move; the echo's windows after it
         triples = 1 + (cfg.echo_translation_step is not None)  # translation, then the turn
-        most = cfg.combined_positions + 2 + triples * (3 + 2 * cfg.echo_shifts) * cfg.uses_echo
+        echo = triples * (3 + 2 * cfg.echo_shifts) + 2 * cfg.echo_rotation_widen
+        most = cfg.combined_positions + 2 + echo * cfg.uses_echo
         assert s.status in ("converged", "budget") and len(s) <= most
         t = w.truth()
         ok_mm += abs(t["offset_mm"]) < 0.35

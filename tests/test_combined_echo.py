@@ -66,7 +66,7 @@ def test_the_echo_takes_the_rotation_past_the_energys_bias_at_least_18_of_20():
         def echo(mm, deg, peak=peak, noise=noise):
             return 200.0 - 1.5 * (deg - peak) ** 2 + 0.2 * noise.standard_normal()
 
-        on, *_ = _drive(_config(echo_refine=True), cy, cr, echo, seed=k)
+        on, *_ = _drive(_config(echo_refine=True, echo_rotation_widen=1), cy, cr, echo, seed=k)
         off, *_ = _drive(_config(echo_refine=False), cy, cr, echo, seed=k)
         with_echo += abs(on[1] - peak) <= 0.3
         without += abs(off[1] - peak) <= 0.3
@@ -135,8 +135,9 @@ def test_the_combined_echo_is_read_in_the_simulator_and_replayed(tmp_path):
 def test_an_echo_noisier_than_its_turn_ends_at_the_models_estimate():
     """A level that moves by more than the triple tells (tissue motion): the vertex's
     standard error exceeds ``echo_rotation_max_sd``, so the run ends where the model put
-    it; with the check off it goes to the (noisy) vertex."""
-    cfg = _config(echo_refine=False)
+    it; with the check off it goes to the (noisy) vertex.  (One triple: the turn read
+    again wider is its own test below.)"""
+    cfg = _config(echo_refine=False, echo_rotation_widen=0)
 
     def echo(mm, deg):
         return 200.0 - 0.3 * (deg - 4.0) ** 2  # a shallow echo: 1.2 grey levels over 2 deg
@@ -151,6 +152,11 @@ def test_an_echo_noisier_than_its_turn_ends_at_the_models_estimate():
     unchecked, *_ = _drive(cfg.replace(echo_refine=True, echo_noise_check=False), 0.5, 3.0,
                            echo, seed=4, echo_sd=1.0)  # fmt: skip
     assert unchecked[1] != pytest.approx(plain[1], abs=0.5 * cfg.min_step_deg)
+    # read again at twice the step, an echo still noisier than the wider turn ends there too
+    wider, phases_w, *_ = _drive(cfg.replace(echo_refine=True, echo_rotation_widen=1), 0.5,
+                                 3.0, echo, seed=4, echo_sd=8.0)  # fmt: skip
+    assert phases_w.count("echo") >= phases.count("echo") + 2  # (+ a step on the way)
+    assert wider[1] == pytest.approx(plain[1], abs=0.5 * cfg.min_step_deg + 1e-9)
 
 
 def _coupled_echo(ye, re_, *, a=50.0, b=0.4, s=-0.03):
@@ -216,3 +222,25 @@ def test_the_translation_triple_moves_only_the_translation_then_turns_there():
     assert phases_off.count("echo") == phases.count("echo") - 3
     with pytest.raises(ValueError, match="echo_translation_step"):
         _config(echo_translation_step=0.0)
+
+
+def test_a_turn_flat_at_its_step_is_read_again_wider_at_least_18_of_20():
+    """A short shaft's echo changes less than ``echo_min_span`` over +-2 deg but more over
+    +-4: with ``echo_rotation_widen`` the turn is read again at twice the step and ends
+    at the echo's peak, without it at the model's estimate."""
+    rng = np.random.default_rng(77)
+    wide = narrow = 0
+    for k in range(20):
+        cy, cr = rng.uniform(-2.5, 2.5), rng.uniform(-10, 10)
+        peak = cr + rng.choice((-1, 1)) * rng.uniform(1.0, 1.6)
+
+        def echo(mm, deg, peak=peak):
+            return 200.0 - 0.07 * (deg - peak) ** 2  # span 0.3-0.8 at +-2 deg, 1.1-2 at +-4
+
+        on, *_ = _drive(_config(echo_refine=True, echo_rotation_widen=1), cy, cr, echo, seed=k)
+        off, *_ = _drive(_config(echo_refine=True, echo_rotation_widen=0), cy, cr, echo, seed=k)
+        wide += abs(on[1] - peak) <= 0.3
+        narrow += abs(off[1] - peak) <= 0.3
+    assert wide >= 18 and narrow <= 5
+    with pytest.raises(ValueError, match="echo_rotation_widen"):
+        _config(echo_rotation_widen=-1)

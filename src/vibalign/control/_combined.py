@@ -62,8 +62,10 @@ The decision
    three windows turned by
    ``-+echo_rotation_step`` about the middle of the imaged shaft (:func:`echo_targets`),
    and ends at the vertex of the parabola through them, turned about that middle; an
-   end the brightest moves the three (``echo_shifts``), and a flat echo or a window
-   whose needle does not stand out ends at the model's estimate.  The energy's estimate
+   end the brightest moves the three (``echo_shifts``), three that cannot decide (flat,
+   or within their noise) can be read again at twice the step (``echo_rotation_widen``,
+   off by default), and a flat echo or a window whose needle does not stand out ends at the model's
+   estimate.  The energy's estimate
    errs along the ridge (a turn about the shaft's middle), which is the turn the echo
    resolves: near the plane the energy follows the tissue's speckle, the echo the
    needle.
@@ -963,6 +965,8 @@ class CombinedState:
     echo_axis: str = "rotation"
     echo_t_points: tuple[tuple[float, float, float, float], ...] = ()
     echo_t_shifts: int = 0
+    # the turn's step over echo_rotation_step: doubled each time its three could not decide
+    echo_scale: float = 1.0
 
 
 def initial_combined_state(config: RestoreConfig) -> CombinedState:
@@ -1296,6 +1300,7 @@ def combined_step(
                 st, phase="echo", estimate=target, echo_line=st.best_line,
                 echo_center=target, echo_points=(), echo_shifts=0,
                 echo_status=status, echo_axis=first, echo_t_points=(), echo_t_shifts=0,
+                echo_scale=1.0,
             )  # fmt: skip
             return _echo_next(new, p, done)
         return done(status, note, target)
@@ -1388,7 +1393,7 @@ def echo_targets(cfg: RestoreConfig, st: CombinedState) -> list[tuple[float, flo
     about the middle of the imaged shaft, so that the plane keeps crossing the shaft
     where the model put it and only the shaft's ends move."""
     cy, cr = st.echo_center
-    d = float(cfg.echo_rotation_step)
+    d = float(cfg.echo_rotation_step) * st.echo_scale
     poses = []
     for k in (-1, 0, 1):
         ay, ar = _about_shaft(st.shaft, k * d)
@@ -1496,6 +1501,17 @@ def _echo_gone(st: CombinedState, done, note: str):
     return done(st.echo_status or "converged", note, st.echo_center, st)
 
 
+def _echo_wider(st: CombinedState, p, done, note: str):
+    """The turn's three cannot decide at this step (flat, or within their noise): read
+    them again at twice the step about the same centre, whose window is kept (a short
+    or steep shaft's echo changes little over a small turn; its span grows with the
+    step squared, the echo's noise does not), at most ``echo_rotation_widen`` times;
+    then end at the centre."""
+    if st.echo_scale >= 2.0**st.config.echo_rotation_widen:
+        return _echo_gone(st, done, note)
+    return _echo_next(dataclasses.replace(st, echo_scale=2.0 * st.echo_scale), p, done)
+
+
 def _echo_next(st: CombinedState, p, done):
     """Go to the nearest echo window not read yet, or decide from the three: the vertex
     of the parabola through them in grey levels (a log-compressed Gaussian echo), turned
@@ -1510,17 +1526,17 @@ def _echo_next(st: CombinedState, p, done):
         return step
     if len(set(xs)) < 3:  # squeezed by the travel limit
         return _echo_gone(st, done, "to estimate")
-    if max(ys) - min(ys) < cfg.echo_min_span:  # flat: it tells nothing
-        return _echo_gone(st, done, "to estimate (flat echo)")
+    if max(ys) - min(ys) < cfg.echo_min_span:  # flat at this step: it tells nothing
+        return _echo_wider(st, p, done, "to estimate (flat echo)")
     limit = cfg.echo_rotation_max_sd if cfg.echo_noise_check else None
     if ys[1] >= ys[0] and ys[1] >= ys[2]:
         v = min(max(parabolic_peak(xs, ys, log=False), xs[0]), xs[2])
         if limit is not None and _vertex_sd(xs, ys, sds) > limit:
-            return _echo_gone(st, done, "to estimate (noisy echo)")
+            return _echo_wider(st, p, done, "to estimate (noisy echo)")
         note = "to echo peak"
     elif limit is not None and not _brighter(ys, sds, cfg.confidence_z):
         # an end the brightest by less than the level's noise: no direction to move in
-        return _echo_gone(st, done, "to estimate (noisy echo)")
+        return _echo_wider(st, p, done, "to estimate (noisy echo)")
     elif st.echo_shifts < cfg.echo_shifts:  # the echo rises beyond an end: move the three
         end = read[0] if ys[0] > ys[2] else read[2]
         moved = dataclasses.replace(

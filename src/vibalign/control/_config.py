@@ -359,7 +359,8 @@ class RestoreConfig(Settings):
         ``-echo_rotation_step``, 0 and ``+echo_rotation_step`` about the middle of the
         imaged shaft (the plane keeps crossing the shaft there, only its ends move),
         and the run ends at the vertex of their echo, turned about that middle: up to
-        ``6 + 4 * echo_shifts`` windows beyond ``combined_positions``.  Strategies
+        ``6 + 4 * echo_shifts + 2 * echo_rotation_widen`` windows beyond
+        ``combined_positions``.  Strategies
         "flank" and "model", one axis ("paper" and "refine" ignore it): where the
         energy converges, take three
         windows at ``-echo_step``, 0 and ``+echo_step`` about its estimate and go to the
@@ -400,6 +401,16 @@ class RestoreConfig(Settings):
         rotation measured no better with such a check: docs/results.md.)
     echo_rotation_max_sd : float
         Axis "both": that largest standard error of the turn (deg).
+    echo_rotation_widen : int
+        Axis "both": a turn's three that cannot decide (flat within ``echo_min_span``,
+        or, with ``echo_noise_check``, within their noise) are read again at twice
+        the step about the same centre (its window kept: two windows more), at most this
+        many times, before the run ends at the centre.  A steep needle's short shaft
+        changes its echo little over +-2 deg; the span grows with the step squared.
+        0 (the default): end at once.  1 measured (docs/results.md, "A wider turn"):
+        0.54 -> 0.50 deg mean on 100 default-preset runs, 0.99 -> 0.95 on 60 realistic,
+        in 0.4 and 1.3 windows more, but as many of the runs it changed ended farther
+        as closer (15 of 34), so it is an option.
     echo_half_width_mm : float
         Half width (mm) of the band the echo is read in: the located line's error and
         the shaft's radius.
@@ -500,6 +511,7 @@ class RestoreConfig(Settings):
     echo_rotation_step: _Positive = 2.0
     echo_translation_step: _Positive | None = 0.15
     echo_rotation_max_sd: _Positive = 0.5
+    echo_rotation_widen: Annotated[int, Field(ge=0)] = 0
     echo_half_width_mm: _Positive = 1.5
     echo_min_contrast: _NonNegative = 2.0
     echo_min_span: _NonNegative = 1.0
