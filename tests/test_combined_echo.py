@@ -66,7 +66,7 @@ def test_the_echo_takes_the_rotation_past_the_energys_bias_at_least_18_of_20():
         def echo(mm, deg, peak=peak, noise=noise):
             return 200.0 - 1.5 * (deg - peak) ** 2 + 0.2 * noise.standard_normal()
 
-        on, *_ = _drive(_config(echo_refine=True, echo_rotation_widen=1), cy, cr, echo, seed=k)
+        on, *_ = _drive(_config(echo_refine=True), cy, cr, echo, seed=k)
         off, *_ = _drive(_config(echo_refine=False), cy, cr, echo, seed=k)
         with_echo += abs(on[1] - peak) <= 0.3
         without += abs(off[1] - peak) <= 0.3

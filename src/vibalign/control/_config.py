@@ -384,9 +384,9 @@ class RestoreConfig(Settings):
         Axis "both": before the turn, three echo windows translated by
         ``-echo_translation_step``, 0 and ``+echo_translation_step`` (mm) about the
         model's estimate put the shaft's middle in the plane, and the turn is read
-        there.  The echo couples the two: with the middle 0.25 mm off the plane, its
-        peak in the turn moves 0.7-2.9 deg (``benchmarks/echo_coupling.py``), while in
-        translation it is sharp (about 50 grey levels per mm squared) and hardly moves
+        there.  The echo couples the two: its peak in the turn moves 2.7-6.2 deg per mm
+        of the middle's distance from the plane (``benchmarks/echo_coupling.py``), while
+        in translation it is sharp (50-110 grey levels per mm squared) and hardly moves
         with the turn (0.002-0.07 mm per deg).  0.15 mm keeps the three on the echo's
         parabolic top (0.4 mm reaches its tissue floor).  ``None``: the turn alone.
     echo_noise_check : bool
